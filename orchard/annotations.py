@@ -44,6 +44,28 @@ class FruitAnnotation:
 
 
 @dataclasses.dataclass
+class FruitCloud:
+    """One manual 3D annotation (the paper's unit of annotation effort), world frame, metres.
+
+    Attributes:
+      id: fruit id (unique in a scene).
+      tree: id of the tree whose box holds the fruit.
+      points: [P, 3] the fruit's points, cropped from the splat's dense point cloud.
+      calyx: [3] the calyx point (a point of the cloud, chosen by the annotator).
+      colors: [P, 3] float RGB in [0, 1] of the points, or None.
+      gaussian_ids: [P] int index of the splat Gaussian each point was sampled from, or None
+        (imported annotations: recovered by nearest Gaussian centre when needed).
+    """
+
+    id: int
+    tree: int
+    points: np.ndarray
+    calyx: np.ndarray
+    colors: np.ndarray | None = None
+    gaussian_ids: np.ndarray | None = None
+
+
+@dataclasses.dataclass
 class TreeBox:
     """One tree's oriented box (centre [3], size [3], rotation [3, 3]) and its split."""
 
