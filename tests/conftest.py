@@ -37,3 +37,15 @@ def tiny_scene(tmp_path_factory):
     from tests.tiny_scene import make_tiny_scene
 
     return make_tiny_scene(tmp_path_factory.mktemp("tiny_scene"))
+
+
+@pytest.fixture(scope="session")
+def smoke_orchard(tmp_path_factory) -> pathlib.Path:
+    """The smoke synthetic orchard (configs/orchard.py:smoke) built once per session: photos,
+    annotations.json with fruit meshes, trees.json."""
+    from configs import orchard as orchard_config
+    from orchard import synthetic
+
+    workdir = tmp_path_factory.mktemp("orchard") / "smoke"
+    synthetic.make_orchard(orchard_config.get_config("smoke"), workdir)
+    return workdir
