@@ -1,0 +1,1 @@
+"""Analysis of the sweeps: statistics (stats), result rows, tables and figures."""

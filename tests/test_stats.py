@@ -1,0 +1,124 @@
+"""Tests of experiments.analysis.stats: bootstrap against a closed form, Tukey's HSD against
+scipy's documented example, compact letters, ranks."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from experiments.analysis import stats
+
+# scipy.stats.tukey_hsd's documented example.
+SCIPY_GROUPS = {
+    "group0": [24.5, 23.5, 26.4, 27.1, 29.9],
+    "group1": [28.4, 34.2, 29.5, 32.2, 30.1],
+    "group2": [26.1, 28.3, 24.3, 26.2, 27.8],
+}
+
+
+def test_bootstrap_mean_matches_normal_theory():
+    rng = np.random.default_rng(0)
+    x = rng.normal(3.0, 2.0, size=2000)
+    low, high = stats.bootstrap_interval(x, np.mean, n_resamples=2000, seed=1)
+    half = 1.96 * x.std() / np.sqrt(len(x))
+    assert low == pytest.approx(x.mean() - half, abs=0.1 * half)
+    assert high == pytest.approx(x.mean() + half, abs=0.1 * half)
+    assert (low, high) == stats.bootstrap_interval(x, np.mean, n_resamples=2000, seed=1)
+    assert (low, high) != stats.bootstrap_interval(x, np.mean, n_resamples=2000, seed=2)
+    wide = stats.bootstrap_interval(x, np.mean, n_resamples=2000, seed=1, confidence=0.99)
+    assert wide[0] < low and wide[1] > high
+    with pytest.raises(ValueError, match="n_resamples"):
+        stats.bootstrap_interval(x, np.mean, n_resamples=10)
+
+
+def test_bootstrap_nested_dicts_arrays_and_sequences():
+    values = [1.0, 2.0, 3.0, 4.0]
+
+    def statistic(sample):
+        a = np.asarray(sample)
+        return {"mean": a.mean(), "inner": {"both": np.array([a.min(), np.nan])}, "name": "x"}
+
+    reps = stats.bootstrap(values, statistic, n_resamples=200, seed=0)
+    assert set(reps) == {"mean", "inner"}  # the string leaf is dropped
+    assert reps["mean"].shape == (200,) and reps["inner"]["both"].shape == (200, 2)
+    iv = stats.percentile_interval(reps)
+    assert 1.0 <= iv["mean"][0] <= iv["mean"][1] <= 4.0
+    low, high = iv["inner"]["both"]
+    assert low[0] == 1.0 and np.isnan(low[1]) and np.isnan(high[1])
+    # The same seed resamples the same images whatever the statistic (paired comparisons).
+    np.testing.assert_array_equal(
+        stats.resample_indices(4, 200, 0), stats.resample_indices(4, 200, 0)
+    )
+
+
+def test_bootstrap_of_metric_records_is_exact_on_identical_images():
+    from freshnet_jax import metrics
+    from tests.test_metrics import hand_image
+
+    records = metrics.image_records([hand_image()] * 5, occlusion_limit=0.85)
+    point = metrics.evaluate_records(records)
+    iv = stats.bootstrap_interval(records, metrics.evaluate_records, n_resamples=100, seed=0)
+    assert iv["f1"] == pytest.approx((point["f1"], point["f1"]))
+    assert iv["neutral_f1"] == pytest.approx((0.5, 0.5))
+    low, high = iv["per_bin"]["recall"]
+    np.testing.assert_allclose(low, point["per_bin"]["recall"])
+    assert np.isnan(high[1])
+
+
+def test_tukey_matches_scipy_documented_example():
+    res = stats.tukey_groups(SCIPY_GROUPS)
+    assert res.names == ["group1", "group2", "group0"]  # best mean first
+    at = {name: k for k, name in enumerate(res.names)}
+
+    def p(a, b):
+        return round(float(res.pvalues[at[a], at[b]]), 3)
+
+    assert p("group0", "group1") == p("group1", "group0") == 0.014
+    assert p("group0", "group2") == 0.980
+    assert p("group1", "group2") == 0.020
+    np.testing.assert_allclose(np.diag(res.pvalues), 1.0)
+    np.testing.assert_allclose(res.means, [30.88, 26.54, 26.28])
+    assert res.best_group == ["group1"]
+    assert res.letters == {"group1": "a", "group2": "b", "group0": "b"}
+    low = stats.tukey_groups(SCIPY_GROUPS, higher_is_better=False)
+    assert low.best_group == ["group0", "group2"]
+    assert low.letters == {"group0": "a", "group2": "a", "group1": "b"}
+    with pytest.raises(ValueError, match="group0"):
+        stats.tukey_groups({"group0": [1.0], "group1": [1.0, 2.0]})
+
+
+def _pvalues(g, significant):
+    p = np.ones((g, g))
+    for i, j in significant:
+        p[i, j] = p[j, i] = 0.001
+    return p
+
+
+def test_compact_letters_hand_cases():
+    assert stats.compact_letters(_pvalues(3, [])) == ["a", "a", "a"]
+    assert stats.compact_letters(_pvalues(3, [(0, 1), (0, 2), (1, 2)])) == ["a", "b", "c"]
+    assert stats.compact_letters(_pvalues(3, [(0, 2)])) == ["a", "ab", "b"]
+    # A-C, A-D, B-D differ: columns {A, B}, {B, C}, {C, D}.
+    assert stats.compact_letters(_pvalues(4, [(0, 2), (0, 3), (1, 3)])) == ["a", "ab", "bc", "c"]
+
+
+def test_compact_letters_share_a_letter_iff_not_significant():
+    rng = np.random.default_rng(0)
+    g = 6
+    pairs = list(itertools.combinations(range(g), 2))
+    for _ in range(30):
+        sig = [pr for pr in pairs if rng.random() < 0.4]
+        letters = stats.compact_letters(_pvalues(g, sig))
+        for i, j in pairs:
+            shares = bool(set(letters[i]) & set(letters[j]))
+            assert shares == ((i, j) not in sig), (sig, letters)
+
+
+def test_average_ranks_with_ties():
+    table = np.array([[0.9, 0.8], [0.9, 0.7], [0.5, 0.9]])
+    np.testing.assert_allclose(stats.average_ranks(table), [1.75, 2.25, 2.0])
+    np.testing.assert_allclose(
+        stats.average_ranks(table, higher_is_better=False), [2.25, 1.75, 2.0]
+    )
+    with pytest.raises(ValueError):
+        stats.average_ranks(np.array([1.0, 2.0]))
