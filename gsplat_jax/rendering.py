@@ -32,11 +32,17 @@ def default_capacity(num_gaussians: int) -> int:
     return max(1 << 12, 16 * num_gaussians)
 
 
-def round_up_capacity(n: int) -> int:
-    """Smallest capacity >= n on a grid of 8 steps per octave (few distinct compiled sizes)."""
+def round_up_capacity(n: int, steps_per_octave: int = 4) -> int:
+    """Smallest capacity >= n on a grid of `steps_per_octave` (a power of 2) sizes per octave
+    (few distinct compiled sizes)."""
     n = max(int(n), 1 << 12)
-    step = 1 << max(0, (n - 1).bit_length() - 3)
+    step = 1 << max(0, (n - 1).bit_length() - steps_per_octave.bit_length())
     return -(-n // step) * step
+
+
+# Eager calls that size the buffer themselves round up coarsely: a sequence of renders of
+# varying content (labelling thousands of views) then compiles a handful of sizes, not dozens.
+EAGER_STEPS_PER_OCTAVE = 2
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
@@ -170,9 +176,13 @@ def rasterization(
     known = _concrete_int(needed)
     grown = False
     if capacity is None:
-        capacity = default_capacity(means.shape[0]) if known is None else round_up_capacity(known)
+        capacity = (
+            default_capacity(means.shape[0])
+            if known is None
+            else round_up_capacity(known, EAGER_STEPS_PER_OCTAVE)
+        )
     elif known is not None and known > capacity:
-        capacity, grown = round_up_capacity(known), True
+        capacity, grown = round_up_capacity(known, EAGER_STEPS_PER_OCTAVE), True
     render, alpha, bins = _composite(proj, feats, bg, means2d_offset, capacity=capacity, **static)
     info = dict(
         means2d=proj.means2d,

@@ -1,0 +1,123 @@
+"""FreshNet losses: TR3D-style assignment, focal objectness, DIoU boxes, stem-direction axis loss.
+
+Assignment (TR3D): each included fruit is assigned to its k nearest valid locations (here also
+within `assign_radius_m`, so that a fruit without points nearby takes no far location); a
+location chosen by several fruits takes the nearest. The occlusion limit is a mask, so one batch
+serves models trained with different limits: fruits with gt_valid & occlusion <= limit are
+positives; locations that would belong to a fruit over the limit are left out of the
+objectness loss (`ignore_excluded`), neither positive nor background.
+
+Box loss: DIoU of the predicted box given the true box's orientation, i.e. the centre
+difference expressed in the true box's frame and the sizes along the same axes; orientation is
+learnt by the axis loss alone: 1 - cos(predicted, true axis), or 1 - |cos| when the stem
+direction is treated as symmetric (config.loss.axis_loss = 'abs_cos').
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def sigmoid_focal_loss(logits, targets, alpha: float, gamma: float):
+    """Elementwise focal loss (Lin et al. 2017). logits, targets ([...], targets in {0, 1})
+    -> [...]."""
+    p = jax.nn.sigmoid(logits)
+    ce = jnp.maximum(logits, 0) - logits * targets + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+    p_t = p * targets + (1 - p) * (1 - targets)
+    alpha_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return alpha_t * (1 - p_t) ** gamma * ce
+
+
+def aligned_diou_loss(offset, size_a, size_b):
+    """DIoU loss of two boxes with the same orientation. offset: [..., 3] centre of a minus
+    centre of b in the boxes' frame; size_a, size_b: [..., 3] full extents -> [...]
+    1 - IoU + |offset|^2 / (diagonal of the enclosing box)^2."""
+    lo = jnp.maximum(offset - size_a / 2, -size_b / 2)
+    hi = jnp.minimum(offset + size_a / 2, size_b / 2)
+    inter = jnp.prod(jnp.maximum(hi - lo, 0.0), axis=-1)
+    union = jnp.prod(size_a, -1) + jnp.prod(size_b, -1) - inter
+    iou = inter / jnp.maximum(union, 1e-12)
+    enc = jnp.maximum(offset + size_a / 2, size_b / 2) - jnp.minimum(
+        offset - size_a / 2, -size_b / 2
+    )
+    return 1.0 - iou + jnp.sum(offset**2, -1) / jnp.maximum(jnp.sum(enc**2, -1), 1e-12)
+
+
+def axis_loss(pred, true, kind: str):
+    """pred, true: [..., 3] unit vectors -> [...]: 1 - cos ('cos') or 1 - |cos| ('abs_cos')."""
+    cos = jnp.sum(pred * true, axis=-1)
+    if kind == "cos":
+        return 1.0 - cos
+    if kind == "abs_cos":
+        return 1.0 - jnp.abs(cos)
+    raise ValueError(f"loss.axis_loss must be 'cos' or 'abs_cos', got {kind!r}")
+
+
+def assign(locations, location_valid, gt_center, gt_mask, k: int, radius: float):
+    """One sample. locations: [Q, 3], location_valid: [Q], gt_center: [M, 3], gt_mask: [M]
+    -> (target [Q] int32 index into M (meaningful where positive), positive [Q] bool)."""
+    d2 = jnp.sum((gt_center[:, None, :] - locations[None, :, :]) ** 2, axis=-1)  # [M, Q]
+    d2 = jnp.where(gt_mask[:, None] & location_valid[None, :], d2, jnp.inf)
+    neg, nearest = jax.lax.top_k(-d2, k)  # [M, k]
+    within = (-neg <= radius**2) & gt_mask[:, None]
+    m = jnp.arange(gt_center.shape[0])[:, None]
+    chosen = jnp.zeros(d2.shape, bool).at[m, nearest].set(within)
+    target = jnp.argmin(jnp.where(chosen, d2, jnp.inf), axis=0).astype(jnp.int32)
+    return target, jnp.any(chosen, axis=0)
+
+
+def _take(x, idx):
+    return jax.vmap(lambda a, i: a[i])(x, idx)
+
+
+def loss_fn(outputs, batch, occlusion_limit, config):
+    """outputs: model.Outputs; batch: data.Batch; occlusion_limit: scalar (may be traced)
+    -> (loss scalar, metrics dict of scalars). Weights and options under config.loss."""
+    lc = config.loss
+    gt_valid = batch.gt_valid.astype(bool)
+    include = gt_valid & (batch.gt_occlusion <= occlusion_limit)
+    loc_valid = outputs.location_valid.astype(bool)
+    assign_mask = gt_valid if lc.ignore_excluded else include
+    target, assigned = jax.vmap(assign, (0, 0, 0, 0, None, None))(
+        jax.lax.stop_gradient(outputs.locations),
+        loc_valid,
+        batch.gt_center,
+        assign_mask,
+        lc.assign_k,
+        lc.assign_radius_m,
+    )
+    positive = assigned & _take(include, target)
+    ignored = assigned & ~positive
+    num_pos = jnp.sum(positive)
+    norm = jnp.maximum(num_pos, 1).astype(jnp.float32)
+
+    focal = sigmoid_focal_loss(
+        outputs.objectness, positive.astype(jnp.float32), lc.focal_alpha, lc.focal_gamma
+    )
+    obj_loss = jnp.sum(jnp.where(loc_valid & ~ignored, focal, 0.0)) / norm
+
+    rot = _take(batch.gt_rotation, target)  # [B, Q, 3, 3]
+    pred_center = outputs.locations + outputs.center_offset
+    delta = jnp.einsum("bqji,bqj->bqi", rot, pred_center - _take(batch.gt_center, target))
+    diou = aligned_diou_loss(delta, jnp.exp(outputs.log_size), _take(batch.gt_size, target))
+    box_loss = jnp.sum(jnp.where(positive, diou, 0.0)) / norm
+
+    true_axis = _take(batch.gt_axis, target)
+    ax = axis_loss(outputs.axis, true_axis, lc.axis_loss)
+    ax_loss = jnp.sum(jnp.where(positive, ax, 0.0)) / norm
+
+    loss = lc.objectness_weight * obj_loss + lc.box_weight * box_loss + lc.axis_weight * ax_loss
+    cos = jnp.clip(jnp.sum(outputs.axis * true_axis, -1), -1.0, 1.0)
+    angle = jnp.degrees(jnp.arccos(cos))
+    metrics = {
+        "loss": loss,
+        "loss/objectness": obj_loss,
+        "loss/box": box_loss,
+        "loss/axis": ax_loss,
+        "num_positive": num_pos.astype(jnp.float32) / outputs.locations.shape[0],
+        "axis_error_deg": jnp.sum(jnp.where(positive, angle, 0.0)) / norm,
+        "center_error_m": jnp.sum(jnp.where(positive, jnp.sqrt(jnp.sum(delta**2, -1) + 1e-12), 0.0))
+        / norm,
+    }
+    return loss, metrics

@@ -1,0 +1,314 @@
+"""FreshNet in Flax: point branch, image branch, fusion and per-location heads.
+
+The ideas of FRESHNet (Son et al., Agriculture 2024; TR3D + image fusion): a 3D branch over the
+coloured point cloud, a 2D branch over the RGB image, image features sampled bilinearly at the
+projections of 3D locations and concatenated (TR3D+FF), and per-location heads predicting
+objectness, the box (centre offset, log size) and the fruit axis as a unit 3-vector (the box's
+first axis points from the centre to the calyx; roll about it is not predicted).
+
+Point branch: PointNet++-style set abstraction, three levels (k-NN grouping with a radius mask,
+a shared layer, max pooling, an MLP per centre), then feature propagation (3-NN inverse distance
+interpolation) back to the first level, whose centres are the detection locations (TR3D's
+single assignment level). Level-l centres are the first N_l points of the randomly ordered cloud
+(random sampling as in RandLA-Net, not farthest-point sampling) and the neighbour indices come
+with the batch (`data.neighborhoods`, exact k-NN by a k-d tree in the loader, cached with the
+sample): on the 2-core CPU, in-graph FPS (1024 of 8192 points) took 0.9 s and brute-force k-NN
+1.1 s per batch of 8, more than the whole training step now costs. A dense voxel 3D-conv
+backbone is costlier still: one 3x3x3 32-channel layer over a 48x32x32 frustum grid took
+2.6 CPU-seconds (forward + backward, batch of 8), against ~0.5 for this whole step. All shapes
+are static. Normalisation is LayerNorm (points) and GroupNorm (image): no mutable state, so
+`model.apply({'params': p}, batch, train=...)` is all training needs.
+
+The image branch is a small CNN trained end to end; `save_image_branch` / `load_image_branch`
+move its parameters in and out (pretrained weights, when someone has them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+
+def default_model_config() -> ml_collections.ConfigDict:
+    """Every FreshNet field: data, augment, model, loss, post (decoding and NMS)."""
+    c = ml_collections.ConfigDict()
+    c.data = dict(
+        num_points=8192,
+        min_depth_m=0.2,
+        max_depth_m=5.0,
+        image_size=(128, 192),  # (Hi, Wi) of the image branch input.
+        max_labels=48,
+        max_occlusion=1.0,  # applied when reading; the training limit is a loss mask.
+        batch_size=8,
+        seed=0,
+        cache_samples=20000,
+    )
+    c.augment = dict(
+        rotate_deg=10.0,
+        flip_prob=0.5,
+        scale_min=0.9,
+        scale_max=1.1,
+        jitter_m=0.002,
+        brightness=0.1,
+    )
+    c.model = dict(
+        point_channels=32,  # per-point features (rgb + sampled image features) before SA1.
+        sa_centers=(1024, 256, 64),  # level 1 centres are the detection locations.
+        sa_neighbors=(16, 16, 16),
+        sa_radius_m=(0.06, 0.2, 0.6),
+        sa_channels=((32, 64), (64, 128), (128, 192)),
+        fp_channels=(128, 96),  # level 3 -> 2, level 2 -> 1.
+        image_channels=(16, 32, 48, 48),
+        image_strides=(2, 2, 1, 1),  # product = stride of the sampled feature map.
+        image_groups=4,
+        fusion="concat",  # 'concat' | 'add' (image features into the point features).
+        head_channels=96,
+        offset_scale_m=0.05,
+        size_prior_m=0.075,
+        prior_prob=0.01,
+    )
+    c.loss = dict(
+        objectness_weight=1.0,
+        box_weight=1.0,
+        axis_weight=1.0,
+        axis_loss="cos",  # 'cos': 1 - cos; 'abs_cos': 1 - |cos| (symmetric).
+        focal_alpha=0.25,
+        focal_gamma=2.0,
+        assign_k=4,
+        assign_radius_m=0.12,
+        ignore_excluded=True,  # locations of fruits over the occlusion limit: no objectness.
+    )
+    c.post = dict(
+        score_threshold=0.3,
+        nms_iou=0.2,
+        pre_nms_topk=128,
+        max_detections=48,
+    )
+    return c
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Outputs:
+    """Per-location predictions for B samples and Q locations.
+
+    locations: [B, Q, 3] camera frame; location_valid: [B, Q] bool; objectness: [B, Q] logits;
+    center_offset: [B, Q, 3] metres (box centre = location + offset); log_size: [B, Q, 3] log
+    full extents (metres) along the box axes; axis: [B, Q, 3] unit fruit axis.
+    """
+
+    locations: jax.Array
+    location_valid: jax.Array
+    objectness: jax.Array
+    center_offset: jax.Array
+    log_size: jax.Array
+    axis: jax.Array
+
+
+def _gather(x, idx):
+    """x: [B, P, ...], idx: [B, ...] -> x gathered per batch element."""
+    return jax.vmap(lambda a, i: a[i])(x, idx)
+
+
+def sample_image(fmap, uv, stride: int):
+    """Bilinear sampling. fmap: [h, w, C] feature map of stride `stride`; uv: [N, 2] continuous
+    pixel coordinates of the input image (pixel centres at +0.5) -> ([N, C], inside [N] bool).
+    Feature cell (i, j) is centred at ((j + 0.5) s, (i + 0.5) s); outside the image -> 0."""
+    h, w, _ = fmap.shape
+    f = uv / stride - 0.5
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w * stride) & (uv[:, 1] >= 0)
+    inside &= uv[:, 1] <= h * stride
+    fx = jnp.clip(f[:, 0], 0.0, w - 1.0)
+    fy = jnp.clip(f[:, 1], 0.0, h - 1.0)
+    x0 = jnp.clip(jnp.floor(fx).astype(jnp.int32), 0, w - 2 if w > 1 else 0)
+    y0 = jnp.clip(jnp.floor(fy).astype(jnp.int32), 0, h - 2 if h > 1 else 0)
+    x1, y1 = jnp.minimum(x0 + 1, w - 1), jnp.minimum(y0 + 1, h - 1)
+    ax, ay = (fx - x0)[:, None], (fy - y0)[:, None]
+    top = fmap[y0, x0] * (1 - ax) + fmap[y0, x1] * ax
+    bottom = fmap[y1, x0] * (1 - ax) + fmap[y1, x1] * ax
+    out = top * (1 - ay) + bottom * ay
+    return jnp.where(inside[:, None], out, 0.0), inside
+
+
+def project(xyz, K):
+    """xyz: [N, 3] camera frame, K: [3, 3] -> uv [N, 2] (z clamped to >= 1e-3)."""
+    p = xyz @ K.T
+    return p[:, :2] / jnp.maximum(p[:, 2:3], 1e-3)
+
+
+class MLP(nn.Module):
+    """Dense -> LayerNorm -> ReLU per layer over the last axis."""
+
+    channels: tuple
+
+    @nn.compact
+    def __call__(self, x):
+        for c in self.channels:
+            x = nn.relu(nn.LayerNorm()(nn.Dense(c)(x)))
+        return x
+
+
+class SetAbstraction(nn.Module):
+    """PointNet++ set abstraction over given neighbourhoods: a shared layer over
+    [features_j, (p_j - c) / radius] for the k neighbours j of each centre c (neighbours beyond
+    `radius` masked, the nearest always kept), max pooling, then an MLP per centre. The first
+    layer is linear in both inputs, so it is evaluated per point and gathered."""
+
+    radius: float
+    channels: tuple
+
+    @nn.compact
+    def __call__(self, xyz, feats, valid, centers, center_valid, nbr):
+        """xyz: [B, P, 3], feats: [B, P, C], valid: [B, P], centers: [B, N, 3], center_valid:
+        [B, N], nbr: [B, N, k] -> features [B, N, channels[-1]] (0 at invalid centres)."""
+        c0 = self.channels[0]
+        position = nn.Dense(c0, use_bias=False)  # one kernel for points and centres.
+        per_point = nn.Dense(c0)(feats) + position(xyz / self.radius)
+        h = nn.relu(_gather(per_point, nbr) - position(centers / self.radius)[:, :, None])
+        d2 = jnp.sum((_gather(xyz, nbr) - centers[:, :, None]) ** 2, -1)
+        keep = ((d2 <= self.radius**2) & _gather(valid, nbr)).at[..., 0].set(True)
+        h = jnp.max(jnp.where(keep[..., None], h, 0.0), axis=2)
+        h = MLP(tuple(self.channels[1:]))(nn.LayerNorm()(h))
+        return jnp.where(center_valid[..., None], h, 0.0)
+
+
+class FeaturePropagation(nn.Module):
+    """Interpolates coarse features onto fine centres from their 3 nearest coarse centres
+    (inverse squared distance), concatenates the fine features, applies an MLP."""
+
+    channels: tuple
+
+    @nn.compact
+    def __call__(self, fine_xyz, fine_feats, coarse_xyz, coarse_feats, coarse_valid, idx):
+        """fine_xyz: [B, N, 3], fine_feats: [B, N, C], coarse_*: [B, N', ...], idx: [B, N, 3]
+        -> [B, N, channels[-1]]."""
+        d2 = jnp.sum((_gather(coarse_xyz, idx) - fine_xyz[:, :, None]) ** 2, -1)
+        w = jnp.where(_gather(coarse_valid, idx), 1.0 / (d2 + 1e-4), 0.0)
+        w = w / jnp.maximum(jnp.sum(w, -1, keepdims=True), 1e-9)
+        interp = jnp.sum(_gather(coarse_feats, idx) * w[..., None], axis=2)
+        return MLP(self.channels)(jnp.concatenate([interp, fine_feats], axis=-1))
+
+
+class ImageBranch(nn.Module):
+    """Small CNN: 3x3 conv -> GroupNorm -> ReLU per layer. [B, Hi, Wi, 3] -> [B, h, w, C] at
+    stride prod(strides)."""
+
+    channels: tuple
+    strides: tuple
+    groups: int
+
+    @nn.compact
+    def __call__(self, image):
+        x = image - 0.5
+        for c, s in zip(self.channels, self.strides, strict=True):
+            x = nn.Conv(c, (3, 3), strides=(s, s), padding="SAME")(x)
+            x = nn.relu(nn.GroupNorm(num_groups=self.groups)(x))
+        return x
+
+
+class FreshNet(nn.Module):
+    """FreshNet. `config` is `default_model_config()` (or a config embedding it); fields under
+    config.model. __call__(batch: data.Batch, train: bool) -> Outputs with Q = sa_centers[0]."""
+
+    config: ml_collections.ConfigDict
+
+    @nn.compact
+    def __call__(self, batch, train: bool = False) -> Outputs:
+        del train  # no dropout or batch statistics.
+        mc = self.config.model
+        xyz, rgb = batch.points[..., :3], batch.points[..., 3:]
+        valid = batch.point_valid.astype(bool)
+        stride = int(np.prod(mc.image_strides))
+        fmap = ImageBranch(
+            tuple(mc.image_channels),
+            tuple(mc.image_strides),
+            mc.image_groups,
+            name="image_branch",
+        )(batch.image)
+
+        def sample_at(points):
+            uv = jax.vmap(project)(points, batch.K_image)
+            return jax.vmap(lambda f, q: sample_image(f, q, stride)[0])(fmap, uv)
+
+        # Early fusion (TR3D+FF): image features at each point's projection.
+        img = sample_at(xyz)
+        if mc.fusion == "concat":
+            feats = nn.Dense(mc.point_channels)(jnp.concatenate([rgb, img], axis=-1))
+        elif mc.fusion == "add":
+            feats = nn.Dense(mc.point_channels)(rgb) + nn.Dense(mc.point_channels)(img)
+        else:
+            raise ValueError(f"model.fusion must be 'concat' or 'add', got {mc.fusion!r}")
+        feats = nn.relu(nn.LayerNorm()(feats))
+
+        levels = [(xyz, feats, valid)]
+        for n, r, ch, nbr in zip(
+            mc.sa_centers, mc.sa_radius_m, mc.sa_channels, batch.neighbors, strict=True
+        ):
+            p_xyz, p_feats, p_valid = levels[-1]
+            c_xyz, c_valid = xyz[:, :n], valid[:, :n]
+            c_feats = SetAbstraction(r, tuple(ch))(p_xyz, p_feats, p_valid, c_xyz, c_valid, nbr)
+            levels.append((c_xyz, c_feats, c_valid))
+        up_xyz, up_feats, up_valid = levels[-1]
+        for (f_xyz, f_feats, f_valid), ch, idx in zip(
+            levels[-2:0:-1], mc.fp_channels, batch.interp[::-1], strict=True
+        ):
+            up_feats = FeaturePropagation((ch,))(f_xyz, f_feats, up_xyz, up_feats, up_valid, idx)
+            up_xyz, up_valid = f_xyz, f_valid
+
+        # Late fusion at the detection locations, then the heads.
+        h = jnp.concatenate([up_feats, sample_at(up_xyz)], axis=-1)
+        h = MLP((mc.head_channels, mc.head_channels))(h)
+        prior = -np.log((1.0 - mc.prior_prob) / mc.prior_prob)
+        objectness = nn.Dense(1, bias_init=nn.initializers.constant(prior))(h)[..., 0]
+        offset = nn.Dense(3, kernel_init=nn.initializers.zeros)(h) * mc.offset_scale_m
+        log_size = nn.Dense(
+            3,
+            kernel_init=nn.initializers.zeros,
+            bias_init=nn.initializers.constant(np.log(mc.size_prior_m)),
+        )(h)
+        axis = nn.Dense(3)(h)
+        axis = axis / jnp.sqrt(jnp.sum(axis**2, -1, keepdims=True) + 1e-12)
+        return Outputs(
+            locations=up_xyz,
+            location_valid=up_valid,
+            objectness=objectness,
+            center_offset=offset,
+            log_size=log_size,
+            axis=axis,
+        )
+
+
+def save_image_branch(params, path) -> None:
+    """Writes params['image_branch'] (msgpack, atomically) for later `load_image_branch`."""
+    import os
+
+    data = flax.serialization.msgpack_serialize(
+        jax.tree_util.tree_map(np.asarray, flax.core.unfreeze(params["image_branch"]))
+    )
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def load_image_branch(params, path):
+    """params (the 'params' collection) with its 'image_branch' replaced by the weights in
+    `path` (written by `save_image_branch`, or converted from any pretrained CNN of the same
+    structure). Raises ValueError when the structure or a shape differs."""
+    with open(path, "rb") as f:
+        loaded = flax.serialization.msgpack_restore(f.read())
+    current = flax.core.unfreeze(params["image_branch"])
+    if jax.tree_util.tree_structure(loaded) != jax.tree_util.tree_structure(current):
+        raise ValueError(f"{path}: image branch parameter tree differs from the model's")
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(current), strict=True):
+        if a.shape != b.shape:
+            raise ValueError(f"{path}: image branch shape {a.shape} != model's {b.shape}")
+    out = dict(flax.core.unfreeze(params))
+    out["image_branch"] = jax.tree_util.tree_map(jnp.asarray, loaded)
+    return out

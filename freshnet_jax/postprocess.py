@@ -1,0 +1,85 @@
+"""FreshNet decoding: per-location predictions -> oriented boxes, jit-able 3D NMS.
+
+Static shapes throughout: the pre_nms_topk highest-scoring valid locations are kept, greedy NMS
+runs over them with `lax.fori_loop` using the exact oriented 3D IoU
+(`freshnet_jax.geometry.iou_3d`), and the max_detections best survivors are returned with a
+validity mask.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from freshnet_jax import geometry
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Detections:
+    """D detections per sample. centers: [B, D, 3]; sizes: [B, D, 3]; rotations: [B, D, 3, 3]
+    (first column = predicted axis); axes: [B, D, 3]; scores: [B, D]; valid: [B, D] bool."""
+
+    centers: jax.Array
+    sizes: jax.Array
+    rotations: jax.Array
+    axes: jax.Array
+    scores: jax.Array
+    valid: jax.Array
+
+
+def greedy_nms(centers, sizes, rotations, valid, iou_threshold: float, iou_fn=None):
+    """Greedy NMS over K candidates already sorted by descending score.
+
+    centers, sizes: [K, 3]; rotations: [K, 3, 3]; valid: [K] bool -> keep [K] bool: candidate i
+    is kept when valid and its IoU with every kept candidate j < i is <= iou_threshold.
+    iou_fn: (centers_a, sizes_a, rotations_a, centers_b, sizes_b, rotations_b) -> [K, K];
+    default geometry.iou_3d.
+    """
+    iou_fn = geometry.iou_3d if iou_fn is None else iou_fn
+    iou = iou_fn(centers, sizes, rotations, centers, sizes, rotations)
+    k = valid.shape[0]
+    earlier = jnp.arange(k)
+
+    def body(i, keep):
+        suppressed = jnp.any(keep & (earlier < i) & (iou[i] > iou_threshold))
+        return keep.at[i].set(valid[i] & ~suppressed)
+
+    return jax.lax.fori_loop(0, k, body, jnp.zeros((k,), bool))
+
+
+def boxes_from_outputs(outputs):
+    """model.Outputs -> (centers [B, Q, 3], sizes [B, Q, 3], rotations [B, Q, 3, 3], axes)."""
+    centers = outputs.locations + outputs.center_offset
+    sizes = jnp.exp(outputs.log_size)
+    rotations = geometry.rotation_from_axis(outputs.axis, xnp=jnp)
+    return centers, sizes, rotations, rotations[..., :, 0]
+
+
+def decode(outputs, config, iou_fn=None) -> Detections:
+    """model.Outputs -> Detections with D = config.post.max_detections (jit-able; config is
+    static). Scores are sigmoid(objectness); candidates need score >= post.score_threshold."""
+    pc = config.post
+    centers, sizes, rotations, axes = boxes_from_outputs(outputs)
+    scores = jax.nn.sigmoid(outputs.objectness)
+    valid = outputs.location_valid.astype(bool) & (scores >= pc.score_threshold)
+
+    def one(centers, sizes, rotations, axes, scores, valid):
+        k = min(pc.pre_nms_topk, scores.shape[0])
+        top, idx = jax.lax.top_k(jnp.where(valid, scores, -1.0), k)
+        keep = greedy_nms(centers[idx], sizes[idx], rotations[idx], valid[idx], pc.nms_iou, iou_fn)
+        d = min(pc.max_detections, k)
+        best, sel = jax.lax.top_k(jnp.where(keep, top, -1.0), d)
+        pick = idx[sel]
+        out = (centers[pick], sizes[pick], rotations[pick], axes[pick], scores[pick], keep[sel])
+        pad = pc.max_detections - d
+        if pad:
+            out = tuple(jnp.concatenate([o, jnp.zeros((pad,) + o.shape[1:], o.dtype)]) for o in out)
+        return out
+
+    c, s, r, a, sc, v = jax.vmap(one)(centers, sizes, rotations, axes, scores, valid)
+    return Detections(
+        centers=c, sizes=s, rotations=r, axes=a, scores=jnp.where(v, sc, 0.0), valid=v
+    )

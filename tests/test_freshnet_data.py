@@ -1,0 +1,184 @@
+"""Tests of freshnet_jax.data: back-projection, sampling, neighbourhoods, augmentation, batching."""
+
+import numpy as np
+import pytest
+
+from freshnet_jax import data
+from freshnet_jax.geometry import rotation_from_axis
+from freshnet_jax.model import default_model_config
+from orchard.dataset import read_dataset
+from tests.tiny_dataset import write_tiny
+
+
+def small_config():
+    c = default_model_config()
+    c.data.update(num_points=40, image_size=(3, 4), max_labels=3, max_depth_m=10.0)
+    c.model.update(sa_centers=(16, 8, 4), sa_neighbors=(4, 4, 2))
+    return c
+
+
+def test_backproject_hand_computed():
+    depth = np.array([[2.0, 0.0, 1.0], [4.0, 3.0, 0.5]])
+    K = np.array([[2.0, 0.0, 1.5], [0.0, 3.0, 1.0], [0.0, 0.0, 1.0]])
+    rgb = np.arange(18, dtype=np.uint8).reshape(2, 3, 3)
+    xyz, colors, valid = data.backproject(depth, K, rgb, min_depth=0.6, max_depth=3.5)
+    # Pixel (row 0, col 0): centre (0.5, 0.5), z = 2 -> x = (0.5 - 1.5) / 2 * 2, y = -0.5 / 3 * 2.
+    np.testing.assert_allclose(xyz[0], [-1.0, -1.0 / 3.0, 2.0])
+    # Pixel (row 1, col 2): centre (2.5, 1.5), z = 0.5.
+    np.testing.assert_allclose(xyz[5], [0.25, 0.5 / 3.0 * 0.5, 0.5])
+    np.testing.assert_array_equal(valid, [True, False, True, False, True, False])
+    np.testing.assert_allclose(colors[4], np.array([12, 13, 14]) / 255.0)
+    # Projection with K gives back the pixel centres.
+    uv = xyz[valid] @ K.T
+    np.testing.assert_allclose(uv[:, :2] / uv[:, 2:], [[0.5, 0.5], [2.5, 0.5], [1.5, 1.5]])
+
+
+def test_neighborhoods_match_brute_force():
+    c = small_config()
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(40, 3))
+    valid = np.arange(40) < 30
+    nb = data.neighborhoods(xyz, valid, c)
+    assert [a.shape for a in nb["neighbors"]] == [(16, 4), (8, 4), (4, 2)]
+    assert [a.shape for a in nb["interp"]] == [(16, 3), (8, 3)]
+    d = np.linalg.norm(xyz[:16, None] - xyz[None, :30], axis=-1)
+    np.testing.assert_array_equal(nb["neighbors"][0], np.argsort(d, axis=1)[:, :4])
+    d = np.linalg.norm(xyz[:16, None] - xyz[None, :8], axis=-1)
+    np.testing.assert_array_equal(nb["interp"][0], np.argsort(d, axis=1)[:, :3])
+
+
+def ellipsoid_sample(seed=0):
+    """Three fruits: points on ellipsoids inscribed in their boxes (distinct extents, so a wrong
+    rotation leaves points outside), one calyx point each, colours from a smooth image."""
+    rng = np.random.default_rng(seed)
+    hi, wi = 60, 80
+    K = np.array([[70.0, 0.0, 41.0], [0.0, 66.0, 29.0], [0.0, 0.0, 1.0]])
+    centers = np.array([[0.12, -0.05, 1.6], [-0.2, 0.1, 2.2], [0.02, 0.15, 1.4]])
+    axes = rng.normal(size=(3, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rotations = rotation_from_axis(axes)
+    sizes = np.array([[0.10, 0.06, 0.04], [0.09, 0.07, 0.05], [0.08, 0.05, 0.07]])
+    points, fruit, calyx = [], [], []
+    for m in range(3):
+        d = rng.normal(size=(30, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        local = np.concatenate([d, [[1.0, 0.0, 0.0]]]) * sizes[m] / 2 * 0.98
+        points.append(centers[m] + local @ rotations[m].T)
+        fruit += [m] * 31
+        calyx.append(len(fruit) - 1)
+    xyz = np.concatenate(points)
+    v, u = np.meshgrid(np.arange(hi) + 0.5, np.arange(wi) + 0.5, indexing="ij")
+    image = np.stack([u / wi, v / hi, 0.5 + 0.4 * np.sin(u / 9.0)], axis=-1).astype(np.float32)
+    uv = xyz @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    colors = image[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    sample = dict(
+        points=np.concatenate([xyz, colors], 1).astype(np.float32),
+        point_valid=np.ones(len(xyz), bool),
+        image=image,
+        K_image=K.astype(np.float32),
+        gt_center=centers.astype(np.float32),
+        gt_size=sizes.astype(np.float32),
+        gt_rotation=rotations.astype(np.float32),
+        gt_axis=axes.astype(np.float32),
+        gt_occlusion=np.zeros(3, np.float32),
+        gt_valid=np.ones(3, bool),
+        gt_calyx_visible=np.ones(3, bool),
+    )
+    return sample, np.array(fruit), np.array(calyx)
+
+
+def bilinear(image, uv):
+    """Reference bilinear lookup at continuous pixel coordinates (centres at +0.5)."""
+    f = uv - 0.5
+    x0, y0 = np.floor(f[:, 0]).astype(int), np.floor(f[:, 1]).astype(int)
+    ax, ay = (f[:, 0] - x0)[:, None], (f[:, 1] - y0)[:, None]
+    top = image[y0, x0] * (1 - ax) + image[y0, x0 + 1] * ax
+    bottom = image[y0 + 1, x0] * (1 - ax) + image[y0 + 1, x0 + 1] * ax
+    return top * (1 - ay) + bottom * ay
+
+
+@pytest.mark.parametrize("flip_prob", [0.0, 1.0])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_augment_keeps_points_in_boxes_axes_at_calyces_and_image_consistent(flip_prob, seed):
+    c = default_model_config()
+    c.augment.update(
+        rotate_deg=40.0, flip_prob=flip_prob, scale_min=0.7, scale_max=1.3, jitter_m=0.0,
+        brightness=0.0,
+    )  # fmt: skip
+    sample, fruit, calyx = ellipsoid_sample(seed)
+    out = data.augment(sample, np.random.default_rng(seed), c)
+    assert not np.allclose(out["points"][:, :3], sample["points"][:, :3])
+    xyz = out["points"][:, :3].astype(np.float64)
+    for m in range(3):
+        R = out["gt_rotation"][m].astype(np.float64)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-5)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-5)
+        np.testing.assert_allclose(R[:, 0], out["gt_axis"][m], atol=1e-6)
+        local = (xyz[fruit == m] - out["gt_center"][m]) @ R
+        assert np.all(np.abs(local) <= out["gt_size"][m] / 2 + 1e-5)
+        to_calyx = xyz[calyx[m]] - out["gt_center"][m]
+        to_calyx /= np.linalg.norm(to_calyx)
+        np.testing.assert_allclose(to_calyx, out["gt_axis"][m], atol=1e-5)
+    # The image moved with the points: the point colours are found at their new projections.
+    uv = xyz @ out["K_image"].T
+    uv = uv[:, :2] / uv[:, 2:]
+    np.testing.assert_allclose(bilinear(out["image"], uv), out["points"][:, 3:], atol=0.03)
+    assert np.array_equal(out["gt_valid"], sample["gt_valid"])
+
+
+def test_augment_flip_reflects_x_and_principal_point():
+    c = default_model_config()
+    c.augment.update(rotate_deg=0.0, flip_prob=1.0, scale_min=1.0, scale_max=1.0)
+    c.augment.update(jitter_m=0.0, brightness=0.0)
+    sample, _, _ = ellipsoid_sample()
+    out = data.augment(sample, np.random.default_rng(0), c)
+    np.testing.assert_allclose(out["points"][:, 0], -sample["points"][:, 0], atol=1e-6)
+    np.testing.assert_allclose(out["gt_axis"][:, 1:], sample["gt_axis"][:, 1:])
+    assert out["K_image"][0, 2] == pytest.approx(80 - 41.0)
+    np.testing.assert_array_equal(out["image"], sample["image"][:, ::-1])
+
+
+def test_augment_jitter_and_brightness():
+    c = default_model_config()
+    c.augment.update(rotate_deg=0.0, flip_prob=0.0, scale_min=1.0, scale_max=1.0)
+    c.augment.update(jitter_m=0.002, brightness=0.2)
+    sample, _, _ = ellipsoid_sample()
+    out = data.augment(sample, np.random.default_rng(3), c)
+    moved = out["points"][:, :3] - sample["points"][:, :3]
+    assert 0.001 < moved.std() < 0.003
+    gain = out["image"] / np.maximum(sample["image"], 1e-6)
+    ok = sample["image"] > 0.1
+    assert np.ptp(gain[ok & (out["image"] < 0.99)]) < 1e-4
+    np.testing.assert_array_equal(out["gt_center"], sample["gt_center"])
+
+
+def test_load_sample_and_batches(tmp_path):
+    specs = [
+        (f"s{i}", "train" if i < 5 else "val", 1 if i < 5 else 3, [0.1, 0.9]) for i in range(6)
+    ]
+    written = write_tiny(tmp_path / "ds", specs)
+    ds = read_dataset(tmp_path / "ds")
+    c = small_config()
+    c.data.max_occlusion = 0.5
+    s = data.load_sample(ds, ds.sample("s0"), c)
+    _, depth, K, _, _ = written["s0"]
+    n_valid = np.count_nonzero((depth >= c.data.min_depth_m) & (depth <= 10.0))
+    assert s["point_valid"].sum() == min(40, n_valid)
+    assert not s["point_valid"][s["point_valid"].sum() :].any()
+    assert s["image"].shape == (3, 4, 3) and s["image"].dtype == np.float32
+    np.testing.assert_allclose(s["K_image"][0], K[0] * 0.5, rtol=1e-6)
+    np.testing.assert_allclose(s["K_image"][1], K[1] * 0.5, rtol=1e-6)
+    np.testing.assert_array_equal(s["gt_valid"], [True, False, False])  # the 0.9 one is read out.
+    c.data.batch_size = 2
+    got = list(
+        data.batches(ds, "train", c, seed=0, augment=True, shuffle=True, drop_remainder=True)
+    )
+    assert len(got) == 2
+    b = got[0]
+    assert b.points.shape == (2, 40, 6) and b.gt_rotation.shape == (2, 3, 3, 3)
+    assert b.neighbors[0].shape == (2, 16, 4) and b.interp[1].shape == (2, 8, 3)
+    rest = list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=False))
+    assert [len(x.points) for x in rest] == [2, 2, 1]
+    again = list(data.batches(ds, "train", c, 0, augment=True, shuffle=True, drop_remainder=True))
+    np.testing.assert_array_equal(again[1].points, got[1].points)

@@ -1,0 +1,145 @@
+"""Tests of freshnet_jax.losses: focal, DIoU, axis losses, assignment and the masked loss."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from freshnet_jax import losses
+from freshnet_jax.data import Batch
+from freshnet_jax.geometry import rotation_from_axis
+from freshnet_jax.model import Outputs, default_model_config
+
+
+def test_focal_loss_hand_values():
+    got = losses.sigmoid_focal_loss(jnp.array([0.0, 2.0]), jnp.array([1.0, 0.0]), 0.25, 2.0)
+    p = 1.0 / (1.0 + np.exp(-2.0))
+    want = [0.25 * 0.5**2 * np.log(2.0), 0.75 * p**2 * np.log1p(np.exp(2.0))]
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    # gamma = 0, alpha = 0.5 is half the binary cross-entropy, also for large logits.
+    got = losses.sigmoid_focal_loss(jnp.array([-30.0, 30.0]), jnp.array([1.0, 1.0]), 0.5, 0.0)
+    np.testing.assert_allclose(got, [15.0, 0.5 * np.log1p(np.exp(-30.0))], rtol=1e-6)
+
+
+def test_diou_hand_values():
+    one = jnp.ones(3)
+    offsets = jnp.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    got = losses.aligned_diou_loss(offsets, jnp.tile(one, (3, 1)), jnp.tile(one, (3, 1)))
+    want = [0.0, 1.0 - 1.0 / 3.0 + 0.25 / 4.25, 1.0 + 4.0 / 11.0]
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+    # A box inside another: IoU = volume ratio, enclosing box = the larger one.
+    got = losses.aligned_diou_loss(jnp.array([0.1, 0.0, 0.0]), jnp.full(3, 0.5), jnp.full(3, 2.0))
+    np.testing.assert_allclose(got, 1.0 - 0.125 / 8.0 + 0.01 / 12.0, rtol=1e-6)
+
+
+def test_axis_loss_variants():
+    a = jnp.array([[1.0, 0.0, 0.0]] * 3)
+    b = jnp.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    np.testing.assert_allclose(losses.axis_loss(a, b, "cos"), [0.0, 2.0, 1.0])
+    np.testing.assert_allclose(losses.axis_loss(a, b, "abs_cos"), [0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="axis_loss"):
+        losses.axis_loss(a, b, "sin")
+
+
+def assign_reference(locations, loc_valid, centers, mask, k, radius):
+    q = len(locations)
+    best = np.full(q, np.inf)
+    target = np.zeros(q, int)
+    for m in np.flatnonzero(mask):
+        d = np.linalg.norm(locations - centers[m], axis=1)
+        d[~loc_valid] = np.inf
+        for i in np.argsort(d, kind="stable")[:k]:
+            if d[i] <= radius and d[i] < best[i]:
+                best[i], target[i] = d[i], m
+    return target, np.isfinite(best)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_assign_picks_k_nearest_locations(seed):
+    rng = np.random.default_rng(seed)
+    locations = rng.uniform(0, 1, (60, 3))
+    loc_valid = rng.uniform(size=60) < 0.9
+    centers = rng.uniform(0, 1, (7, 3))
+    mask = np.array([True, True, False, True, True, True, False])
+    target, positive = losses.assign(
+        jnp.asarray(locations), loc_valid, jnp.asarray(centers), mask, 4, 0.35
+    )
+    want_target, want_positive = assign_reference(locations, loc_valid, centers, mask, 4, 0.35)
+    np.testing.assert_array_equal(positive, want_positive)
+    np.testing.assert_array_equal(np.asarray(target)[want_positive], want_target[want_positive])
+    assert positive.sum() > 10 and not positive[~loc_valid].any()
+
+
+def make_problem(axis_sign=1.0):
+    """Two samples, Q = 5 locations, M = 2 fruits (the second 60 % occluded); location 0 is at
+    fruit 0, location 1 at fruit 1, the rest far away."""
+    axes = np.array([[0.0, 0.6, 0.8], [1.0, 0.0, 0.0]])
+    centers = np.array([[0.0, 0.0, 2.0], [0.5, 0.0, 2.0]])
+    locations = np.array([[0.01, 0.0, 2.0], [0.5, 0.01, 2.0], [3, 3, 3], [4, 4, 4], [5, 5, 5]])
+    b = 2
+    batch = Batch(
+        points=np.zeros((b, 4, 6)),
+        point_valid=np.ones((b, 4), bool),
+        image=np.zeros((b, 4, 4, 3)),
+        K_image=np.tile(np.eye(3), (b, 1, 1)),
+        gt_center=np.tile(centers, (b, 1, 1)),
+        gt_size=np.full((b, 2, 3), 0.08),
+        gt_rotation=np.tile(rotation_from_axis(axes), (b, 1, 1, 1)),
+        gt_axis=np.tile(axes, (b, 1, 1)),
+        gt_occlusion=np.tile([0.1, 0.6], (b, 1)),
+        gt_valid=np.ones((b, 2), bool),
+        gt_calyx_visible=np.ones((b, 2), bool),
+        neighbors=(),
+        interp=(),
+    )
+    pred_axis = np.zeros((b, 5, 3))
+    pred_axis[:, :2] = axis_sign * axes
+    pred_axis[:, 2:] = [0, 0, 1]
+    outputs = Outputs(
+        locations=jnp.tile(jnp.asarray(locations), (b, 1, 1)),
+        location_valid=jnp.ones((b, 5), bool),
+        objectness=jnp.zeros((b, 5)),
+        center_offset=jnp.tile(jnp.asarray(centers[[0, 1, 0, 0, 0]] - locations), (b, 1, 1)),
+        log_size=jnp.full((b, 5, 3), np.log(0.08)),
+        axis=jnp.asarray(pred_axis),
+    )
+    return outputs, batch
+
+
+def loss_config(axis_loss="cos"):
+    c = default_model_config()
+    c.loss.update(assign_k=1, assign_radius_m=0.1, axis_loss=axis_loss)
+    return c
+
+
+def test_loss_fn_masks_fruits_over_the_occlusion_limit():
+    outputs, batch = make_problem()
+    c = loss_config()
+    loss, m = jax.jit(lambda o, b, limit: losses.loss_fn(o, b, limit, c))(outputs, batch, 0.5)
+    assert float(m["num_positive"]) == 1.0  # one fruit per sample is within the limit.
+    assert float(m["loss/box"]) == pytest.approx(0.0, abs=1e-5)
+    assert float(m["loss/axis"]) == pytest.approx(0.0, abs=1e-6)
+    # Objectness at the excluded fruit's location is ignored; at background it counts.
+    bump = outputs.objectness.at[:, 1].set(5.0)
+    loss_ignored, _ = losses.loss_fn(dataclass_replace(outputs, objectness=bump), batch, 0.5, c)
+    assert float(loss_ignored) == pytest.approx(float(loss), rel=1e-6)
+    bump = outputs.objectness.at[:, 3].set(5.0)
+    loss_bg, _ = losses.loss_fn(dataclass_replace(outputs, objectness=bump), batch, 0.5, c)
+    assert float(loss_bg) > float(loss) + 0.1
+    _, m_all = losses.loss_fn(outputs, batch, 1.0, c)
+    assert float(m_all["num_positive"]) == 2.0
+
+
+def test_loss_fn_axis_variants():
+    outputs, batch = make_problem(axis_sign=-1.0)
+    _, m = losses.loss_fn(outputs, batch, 1.0, loss_config("cos"))
+    assert float(m["loss/axis"]) == pytest.approx(2.0, rel=1e-5)
+    assert float(m["axis_error_deg"]) == pytest.approx(180.0, abs=0.1)
+    _, m = losses.loss_fn(outputs, batch, 1.0, loss_config("abs_cos"))
+    assert float(m["loss/axis"]) == pytest.approx(0.0, abs=1e-5)
+
+
+def dataclass_replace(outputs, **kw):
+    import dataclasses
+
+    return dataclasses.replace(outputs, **kw)

@@ -1,0 +1,186 @@
+"""Tests of freshnet_jax.model: bilinear sampling, shapes, finiteness, image-branch weights, and
+that the whole network (with the loss) overfits a tiny problem."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from freshnet_jax import data, losses, model
+from freshnet_jax.geometry import rotation_from_axis
+
+
+def tiny_config(fusion="concat"):
+    c = model.default_model_config()
+    c.data.update(num_points=160, image_size=(16, 24), max_labels=4)
+    c.model.update(
+        point_channels=8, sa_centers=(48, 16, 8), sa_neighbors=(8, 8, 4),
+        sa_radius_m=(0.1, 0.3, 0.8), sa_channels=((16, 16), (16, 32), (32, 32)),
+        fp_channels=(32, 16), image_channels=(8, 8), image_strides=(2, 1), image_groups=2,
+        head_channels=16, fusion=fusion,
+    )  # fmt: skip
+    c.loss.update(assign_k=3, assign_radius_m=0.15)
+    return c
+
+
+def scene(rng, config):
+    """A leaf-green background plane at z ~ 2 m with three red fruits (points on spheres of
+    radius 4 cm in front of it); the image is the points' colours splatted at their pixels."""
+    dc = config.data
+    hi, wi = dc.image_size
+    K = np.array([[20.0, 0, wi / 2], [0, 20.0, hi / 2], [0, 0, 1]])
+    centers = np.stack([rng.uniform(-0.5, 0.5, 3), rng.uniform(-0.3, 0.3, 3), np.full(3, 1.9)], 1)
+    axes = rng.normal(size=(3, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    n_fruit = 20
+    d = rng.normal(size=(3, n_fruit, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    fruit = (centers[:, None] + 0.04 * d).reshape(-1, 3)
+    # Colour code the calyx side (a darker cap around +axis), as a cue for the axis.
+    dark = (np.einsum("mpc,mc->mp", d, axes) > 0.6).reshape(-1)
+    fruit_rgb = np.where(dark[:, None], [0.3, 0.05, 0.05], [0.85, 0.1, 0.1])
+    n_bg = dc.num_points - len(fruit)
+    bg = np.stack([rng.uniform(-1, 1, n_bg), rng.uniform(-0.6, 0.6, n_bg), np.full(n_bg, 2.0)], 1)
+    xyz = np.concatenate([fruit, bg])
+    rgb = np.concatenate([fruit_rgb, np.tile([0.2, 0.5, 0.15], (n_bg, 1))])
+    order = rng.permutation(len(xyz))
+    xyz, rgb = xyz[order], rgb[order]
+    image = np.zeros((hi, wi, 3), np.float32)
+    uv = xyz @ K.T
+    uv = np.clip((uv[:, :2] / uv[:, 2:]).astype(int), 0, [wi - 1, hi - 1])
+    image[uv[::-1, 1], uv[::-1, 0]] = rgb[::-1]
+    s = dict(
+        points=np.concatenate([xyz, rgb], 1).astype(np.float32),
+        point_valid=np.ones(len(xyz), bool),
+        image=image,
+        K_image=K.astype(np.float32),
+    )
+    labels = type("L", (), {})()
+    labels.center, labels.size = centers, np.full((3, 3), 0.08)
+    labels.rotation, labels.axis = rotation_from_axis(axes), axes
+    labels.occlusion, labels.calyx_visible = np.zeros(3), np.ones(3, bool)
+    s.update(data._pad_labels(labels, dc.max_labels))
+    s.update(data.neighborhoods(xyz, s["point_valid"], config))
+    return s
+
+
+def init(net, batch, seed=0):
+    return jax.jit(net.init)(jax.random.PRNGKey(seed), batch)
+
+
+def make_batch(config, n=2, seed=0):
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(jnp.asarray, data.collate([scene(rng, config) for _ in range(n)]))
+
+
+def test_sample_image_matches_reference():
+    rng = np.random.default_rng(0)
+    fmap = rng.normal(size=(5, 7, 3)).astype(np.float32)
+    stride = 4
+    uv = np.array([[2.0, 2.0], [6.0, 2.0], [13.0, 9.5], [27.9, 19.9], [-1.0, 3.0]])
+    got, inside = model.sample_image(jnp.asarray(fmap), jnp.asarray(uv), stride)
+    # (2, 2) is the centre of cell (0, 0); (6, 2) of cell (0, 1); (13, 9.5) between cells.
+    np.testing.assert_allclose(got[0], fmap[0, 0], rtol=1e-6)
+    np.testing.assert_allclose(got[1], fmap[0, 1], rtol=1e-6)
+    fx, fy = 13.0 / 4 - 0.5, 9.5 / 4 - 0.5
+    x0, y0, ax, ay = 2, 1, fx - 2, fy - 1
+    want = (
+        fmap[y0, x0] * (1 - ax) * (1 - ay)
+        + fmap[y0, x0 + 1] * ax * (1 - ay)
+        + fmap[y0 + 1, x0] * (1 - ax) * ay
+        + fmap[y0 + 1, x0 + 1] * ax * ay
+    )
+    np.testing.assert_allclose(got[2], want, rtol=1e-5)
+    np.testing.assert_allclose(got[3], fmap[4, 6], rtol=1e-6)  # border: clamped to the edge cell.
+    np.testing.assert_array_equal(inside, [True, True, True, True, False])
+    np.testing.assert_array_equal(got[4], 0.0)
+
+
+@pytest.mark.parametrize("fusion", ["concat", "add"])
+def test_outputs_shapes_finite_unit_axes(fusion):
+    c = tiny_config(fusion)
+    batch = make_batch(c)
+    net = model.FreshNet(c)
+    variables = init(net, batch)
+    assert set(variables) == {"params"}  # no mutable state for train.py to carry.
+    out = jax.jit(lambda v, b: net.apply(v, b, train=False))(variables, batch)
+    assert out.locations.shape == (2, 48, 3) and out.location_valid.shape == (2, 48)
+    assert out.objectness.shape == (2, 48)
+    assert out.center_offset.shape == out.log_size.shape == out.axis.shape == (2, 48, 3)
+    for leaf in jax.tree.leaves(out):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float32)))
+    np.testing.assert_allclose(jnp.linalg.norm(out.axis, axis=-1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(out.locations, batch.points[:, :48, :3])
+    p = jax.nn.sigmoid(out.objectness)  # starts near the prior 0.01.
+    assert 0.005 < float(p.mean()) < 0.02 and float(p.max()) < 0.1
+
+
+def test_bad_fusion_is_a_value_error():
+    c = tiny_config("sum")
+    with pytest.raises(ValueError, match="fusion"):
+        init(model.FreshNet(c), make_batch(c))
+
+
+def test_image_branch_weights_round_trip(tmp_path):
+    c = tiny_config()
+    batch = make_batch(c)
+    net = model.FreshNet(c)
+    init_fn = jax.jit(net.init)
+    params = init_fn(jax.random.PRNGKey(0), batch)["params"]
+    other = init_fn(jax.random.PRNGKey(1), batch)["params"]
+    model.save_image_branch(other, tmp_path / "cnn.msgpack")
+    loaded = model.load_image_branch(params, tmp_path / "cnn.msgpack")
+    for a, b in zip(
+        jax.tree.leaves(loaded["image_branch"]),
+        jax.tree.leaves(other["image_branch"]),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    rest = {k: v for k, v in loaded.items() if k != "image_branch"}
+    for a, b in zip(
+        jax.tree.leaves(rest), jax.tree.leaves({k: params[k] for k in rest}), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    small = dict(params)
+    small["image_branch"] = jax.tree.map(lambda x: x[..., :4], params["image_branch"])
+    with pytest.raises(ValueError, match="cnn.msgpack"):
+        model.load_image_branch(small, tmp_path / "cnn.msgpack")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("axis_loss", ["cos", "abs_cos"])
+def test_loss_decreases_on_tiny_overfit(axis_loss):
+    c = tiny_config()
+    c.loss.axis_loss = axis_loss
+    batch = make_batch(c)
+    net = model.FreshNet(c)
+    params = init(net, batch)["params"]
+    opt = optax.adam(3e-3)
+    state = opt.init(params)
+
+    @jax.jit
+    def step(params, state):
+        def f(p):
+            return losses.loss_fn(net.apply({"params": p}, batch, train=True), batch, 1.0, c)
+
+        (loss, metrics), grads = jax.value_and_grad(f, has_aux=True)(params)
+        updates, state = opt.update(grads, state, params)
+        return optax.apply_updates(params, updates), state, metrics
+
+    history = []
+    for _ in range(40):
+        params, state, m = step(params, state)
+        history.append({k: float(v) for k, v in m.items()})
+    first, last = history[0], history[-1]
+    assert first["num_positive"] > 3
+    assert last["loss"] < 0.65 * first["loss"]
+    assert last["loss/axis"] < 0.5 * first["loss/axis"]
+    assert last["loss/box"] < first["loss/box"]
+
+
+def test_outputs_is_a_pytree():
+    leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6))
+    assert len(leaves) == len(dataclasses.fields(model.Outputs))

@@ -1,0 +1,93 @@
+"""Tests of freshnet_jax.postprocess: greedy 3D NMS against a slow numpy reference, decoding."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from freshnet_jax import geometry, postprocess
+from freshnet_jax.model import Outputs, default_model_config
+
+
+def aligned_iou_numpy(ca, sa, cb, sb):
+    """IoU of axis-aligned boxes (all pairs), written out in numpy."""
+    lo = np.maximum(ca[:, None] - sa[:, None] / 2, cb[None] - sb[None] / 2)
+    hi = np.minimum(ca[:, None] + sa[:, None] / 2, cb[None] + sb[None] / 2)
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=-1)
+    return inter / (np.prod(sa, -1)[:, None] + np.prod(sb, -1)[None] - inter)
+
+
+def greedy_reference(iou, valid, threshold):
+    kept = []
+    for i in range(len(valid)):
+        if valid[i] and all(iou[i, j] <= threshold for j in kept):
+            kept.append(i)
+    keep = np.zeros(len(valid), bool)
+    keep[kept] = True
+    return keep
+
+
+def random_boxes(rng, n, spread=0.2):
+    centers = rng.uniform(0, spread, (n, 3))
+    sizes = rng.uniform(0.05, 0.1, (n, 3))
+    axes = rng.normal(size=(n, 3))
+    return centers, sizes, geometry.rotation_from_axis(axes)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_greedy_nms_matches_reference_axis_aligned(seed):
+    rng = np.random.default_rng(seed)
+    centers, sizes, _ = random_boxes(rng, 40)
+    rotations = np.tile(np.eye(3), (40, 1, 1))
+    valid = rng.uniform(size=40) < 0.85
+
+    def aligned_iou(ca, sa, ra, cb, sb, rb):
+        lo = jnp.maximum(ca[:, None] - sa[:, None] / 2, cb[None] - sb[None] / 2)
+        hi = jnp.minimum(ca[:, None] + sa[:, None] / 2, cb[None] + sb[None] / 2)
+        inter = jnp.prod(jnp.clip(hi - lo, 0, None), axis=-1)
+        return inter / (jnp.prod(sa, -1)[:, None] + jnp.prod(sb, -1)[None] - inter)
+
+    nms = jax.jit(postprocess.greedy_nms, static_argnums=(4, 5))
+    keep = nms(centers, sizes, rotations, valid, 0.2, aligned_iou)
+    want = greedy_reference(aligned_iou_numpy(centers, sizes, centers, sizes), valid, 0.2)
+    np.testing.assert_array_equal(keep, want)
+    assert 3 < want.sum() < valid.sum()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_greedy_nms_oriented_matches_reference(seed):
+    rng = np.random.default_rng(seed)
+    centers, sizes, rotations = random_boxes(rng, 24)
+    valid = np.ones(24, bool)
+    keep = jax.jit(postprocess.greedy_nms, static_argnums=4)(centers, sizes, rotations, valid, 0.1)
+    iou = np.asarray(geometry.iou_3d(centers, sizes, rotations, centers, sizes, rotations))
+    np.testing.assert_array_equal(keep, greedy_reference(iou, valid, 0.1))
+    assert 1 < keep.sum() < 24
+
+
+def test_decode_keeps_best_of_duplicates_and_pads():
+    c = default_model_config()
+    c.post.update(score_threshold=0.3, nms_iou=0.2, pre_nms_topk=6, max_detections=4)
+    # Q = 8 locations: two fruits, each predicted by several locations, plus low scores.
+    loc = np.array(
+        [[0, 0, 2], [0.01, 0, 2], [0, 0.01, 2], [0.5, 0, 2], [0.51, 0, 2]] + [[1, 1, 3]] * 3
+    )
+    logits = np.array([2.0, 1.0, 3.0, 0.5, 1.5, -3.0, -3.0, -3.0])
+    axis = np.tile([0.0, 0.0, -2.0], (8, 1))
+    outputs = Outputs(
+        locations=jnp.asarray(loc[None], jnp.float32),
+        location_valid=jnp.ones((1, 8), bool),
+        objectness=jnp.asarray(logits[None], jnp.float32),
+        center_offset=jnp.zeros((1, 8, 3)),
+        log_size=jnp.full((1, 8, 3), np.log(0.08)),
+        axis=jnp.asarray(axis[None] / 2.0, jnp.float32),
+    )
+    det = jax.jit(lambda o: postprocess.decode(o, c))(outputs)
+    assert det.centers.shape == (1, 4, 3) and det.rotations.shape == (1, 4, 3, 3)
+    np.testing.assert_array_equal(det.valid[0], [True, True, False, False])
+    np.testing.assert_allclose(det.centers[0, :2], loc[[2, 4]], atol=1e-6)
+    np.testing.assert_allclose(det.scores[0, :2], 1 / (1 + np.exp(-logits[[2, 4]])), rtol=1e-6)
+    np.testing.assert_allclose(det.rotations[0, :, :, 0], det.axes[0], atol=1e-6)
+    np.testing.assert_allclose(det.axes[0, 0], [0, 0, -1], atol=1e-6)
+    np.testing.assert_allclose(det.sizes[0, 0], 0.08, rtol=1e-5)
+    assert np.all(np.asarray(det.scores[0, 2:]) == 0)
