@@ -1,0 +1,421 @@
+"""Occlusion rate of a fruit in an image (paper section 2.1.3, "Automated transfer to image
+space"), two methods, and their report against a known truth.
+
+Both methods compare a depth image of the fruit alone with the expected depth ('ED') of the
+full splat, rendered once per image (`scene_depth`): a fruit pixel is occluded where the fruit
+lies more than `depth_tolerance_m` (15 mm in the paper) behind the full splat. o = s_O / s_T
+with s_T the fruit pixels inside the image and s_O the occluded ones.
+
+  'paper'  The fruit's point cloud alone is z-buffered: every point fills the pixels of a disc
+           of `point_radius_px` around its pixel (0: its own pixel only). Holes in the front of
+           the cloud let points of the back show through; the splat is 5-8 cm nearer there, so
+           fully visible fruits read as partly occluded (~13-16% in the paper).
+  'ours'   The fruit's own Gaussians (those its cloud was sampled from, or for imported clouds
+           those centred within `neighbour_radius_m` of its points) are rendered alone with the
+           splatter into a crop around the fruit: alpha > `alpha_threshold` is the silhouette
+           s_T (a closed surface, no holes). `visibility='depth'` (default): the paper's 15 mm
+           test on the alone-render's expected depth. `visibility='share'`: occluded where the
+           fruit's Gaussians carry less than `min_share` of the weight in the full render than
+           alone (w_full / alpha_alone < 0.5: more than half of the pixel shows something in
+           front); the full render then carries each Gaussian's fruit as two extra channels
+           (weight, weight x index) in its single pass (`scene_depth(..., owner)`). The depth
+           test counts a faint edge in front (alpha > tol / gap) as occluding already; 'share'
+           does not, but needs the splat itself as the full render.
+
+Measured against the synthetic orchard's truth (default config, 600 x 400 photos, fruits of
+~150 px, every 8th photo: 541 labels, 37 with true occlusion <= 2%; clouds of ~2000 points per
+fruit drawn from a mesh splat's fruit Gaussians), with the exact depth and instance images as
+the full render: 'ours' (depth test) mae 2.4 points, bias -0.6, mean on unoccluded fruits 1.1%;
+'paper' with 1 px discs 2.8 / -0.8 / 1.1%, with single-pixel points 1.9 / +0.2 / 4.4% (holes).
+With the mesh splat (orchard/mesh_splat.py defaults) as the full render, every method reads
+~14 points too high (mae 14-15, unoccluded fruits at ~8%: its blurred leaves hide more of the
+fruits than the meshes do): the splat's fidelity, not the test, dominates there.
+
+A fruit's result is a `Silhouette` (a crop: corner, mask, depth); `rates` turns silhouettes into
+occlusion rates, pixel counts and 2D boxes. `occlusion_report` and `write_scatter` measure a
+method against the truth (e.g. the synthetic orchard's visibility.jsonl).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from gsplat_jax import rendering
+from gsplat_jax.camera import Camera
+from gsplat_jax.gaussians import Gaussians
+
+METHODS = ("paper", "ours")
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Occlusion settings (shared by `orchard.labels`)."""
+    c = ml_collections.ConfigDict()
+    c.method = "ours"
+    c.depth_tolerance_m = 0.015  # the paper's 15 mm
+    c.point_radius_px = 1.0  # 'paper': disc radius of a point in the z-buffer
+    c.alpha_threshold = 0.5  # 'ours': silhouette of the fruit-alone render
+    c.visibility = "depth"  # 'ours': 'depth' (15 mm test) or 'share' (weight in the full render)
+    c.min_share = 0.5  # 'ours', 'share': visible where w_full >= min_share * alpha_alone
+    c.neighbour_radius_m = 0.003  # 'ours', clouds without gaussian_ids
+    c.scene_min_alpha = 0.05  # full splat: pixels below this alpha have no depth (inf)
+    c.crop_margin_px = 2  # 'ours': added around the Gaussians' 2-sigma extent
+    c.max_margin_px = 48  # 'ours': cap of that extent (guards against huge Gaussians)
+    c.near_m = 0.01
+    return c
+
+
+@dataclasses.dataclass
+class SceneDepth:
+    """The full splat seen from one camera: depth [H, W] expected depth (metres; inf where the
+    splat's alpha is under `scene_min_alpha`), alpha [H, W]; with fruit owners given, also
+    fruit_weight [H, W] (the summed blending weight of all fruits' Gaussians) and fruit_index
+    [H, W] (their weighted mean of fruit index + 1; 0 where no fruit contributes)."""
+
+    depth: np.ndarray
+    alpha: np.ndarray
+    fruit_weight: np.ndarray | None = None
+    fruit_index: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class Silhouette:
+    """One fruit alone in one image, a crop of it at pixel corner (x0, y0): mask [h, w] bool
+    (fruit pixels, all inside the image), depth [h, w] fruit depth (inf off the mask), alpha
+    [h, w] of the alone-render ('ours'; None for points)."""
+
+    x0: int
+    y0: int
+    mask: np.ndarray
+    depth: np.ndarray
+    alpha: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class FruitGaussians:
+    """A fruit's own Gaussians, activated, padded with transparent slots to a bucketed count
+    (few compiled shapes): means [G, 3], quats [G, 4] wxyz, scales [G, 3], opacities [G]."""
+
+    means: np.ndarray
+    quats: np.ndarray
+    scales: np.ndarray
+    opacities: np.ndarray
+
+
+def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None) -> SceneDepth:
+    """The full splat's render for the occlusion tests, once per image, shared by its fruits.
+
+    Args:
+      gaussians: the full splat [N].
+      camera: the image's camera.
+      owner: optional [N] int, the index of the fruit each Gaussian belongs to (-1: none),
+        e.g. `orchard.labels.Fruits.owner`; needed by 'ours' with visibility 'share'.
+    """
+    if owner is None:
+        depth, alpha, _ = rendering.render(gaussians, camera, render_mode="ED")
+        weight = index = None
+    else:
+        owner = np.asarray(owner)
+        if owner.shape != (gaussians.capacity,):
+            raise ValueError(f"owner must be [{gaussians.capacity}], got {owner.shape}")
+        ind = (owner >= 0).astype(np.float32)
+        feats = jnp.asarray(np.stack([ind, ind * (owner + 1)], -1), jnp.float32)
+        out, alpha, _ = rendering.rasterization(
+            gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, feats,
+            jnp.asarray(camera.cam_from_world, jnp.float32), jnp.asarray(camera.K, jnp.float32),
+            width=camera.width, height=camera.height, render_mode="RGB+ED",
+        )  # fmt: skip
+        out = np.asarray(out)
+        depth, weight = out[..., 2:], out[..., 0]
+        index = np.where(weight > 1e-6, out[..., 1] / np.maximum(weight, 1e-6), 0.0)
+    depth, alpha = np.asarray(depth[..., 0], np.float32), np.asarray(alpha[..., 0], np.float32)
+    depth = np.where(alpha >= config.scene_min_alpha, depth, np.inf)
+    return SceneDepth(depth, alpha, weight, None if index is None else index.astype(np.float32))
+
+
+def padded_count(n: int) -> int:
+    """Slots for n Gaussians: n rounded up to 8 steps an octave, at least 64."""
+    return _round_up(n, steps_per_octave=8, minimum=64)
+
+
+def fruit_gaussians(gaussians: Gaussians, ids: np.ndarray, capacity=None) -> FruitGaussians:
+    """The Gaussians `ids` [G] of a splat (dead ones dropped), padded to `capacity` slots
+    (default: G rounded up to 8 steps an octave). Give all fruits of a scene one capacity and
+    the fruit-alone renders compile once per crop size."""
+    ids = np.unique(np.asarray(ids, np.int64))
+    if len(ids) and (ids.min() < 0 or ids.max() >= gaussians.capacity):
+        raise ValueError(f"gaussian ids out of range [0, {gaussians.capacity}): {ids.max()}")
+    ids = ids[np.asarray(gaussians.alive)[ids]]
+    n = len(ids)
+    cap = padded_count(n) if capacity is None else int(capacity)
+    if cap < n:
+        raise ValueError(f"capacity {cap} is smaller than the fruit's {n} Gaussians")
+
+    def take(a, fill):
+        a = np.asarray(a, np.float32)[ids]
+        pad = np.broadcast_to(np.asarray(fill, np.float32), (cap - n,) + a.shape[1:])
+        return np.concatenate([a, pad])
+
+    return FruitGaussians(
+        means=take(gaussians.means, 0.0),
+        quats=take(gaussians.quats, [1.0, 0.0, 0.0, 0.0]),
+        scales=take(gaussians.scales, 1e-4),
+        opacities=take(gaussians.opacities, 0.0),
+    )
+
+
+def neighbour_ids(tree, points: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the Gaussian centres within `radius` of any of points [P, 3]; `tree` is a
+    scipy cKDTree of the splat's means [N, 3], built once and shared by all fruits."""
+    hits = tree.query_ball_point(np.asarray(points), r=radius)
+    return np.unique(np.concatenate([np.asarray(h, np.int64) for h in hits] + [np.zeros(0, int)]))
+
+
+# --------------------------------------------------------------------------- 'paper' method
+
+
+def _disc(radius: float) -> np.ndarray:
+    r = int(np.floor(radius))
+    dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+    keep = dx**2 + dy**2 <= radius**2
+    return np.stack([dx[keep], dy[keep]], -1)
+
+
+def point_silhouettes(points_cam: list, K, width: int, height: int, config) -> list:
+    """The 'paper' method: z-buffer of each fruit's points alone, all fruits at once.
+
+    Args:
+      points_cam: F arrays [P_f, 3], camera-frame points of each fruit.
+      K: [3, 3]; width, height: the image.
+
+    Returns:
+      F `Silhouette`s (None where no point lands in the image).
+    """
+    K = np.asarray(K, np.float64)
+    disc = _disc(float(config.point_radius_px))
+    fruit, px, py, z = [], [], [], []
+    for f, pts in enumerate(points_cam):
+        pts = np.asarray(pts, np.float64)
+        pts = pts[pts[:, 2] > config.near_m]
+        u = np.floor(K[0, 0] * pts[:, 0] / pts[:, 2] + K[0, 2]).astype(np.int64)
+        v = np.floor(K[1, 1] * pts[:, 1] / pts[:, 2] + K[1, 2]).astype(np.int64)
+        fruit.append(np.full(len(pts), f))
+        px.append(u)
+        py.append(v)
+        z.append(pts[:, 2])
+    fruit, px, py, z = (np.concatenate(a) if a else np.zeros(0) for a in (fruit, px, py, z))
+    # Every point covers the disc around its pixel; keep the pixels inside the image.
+    fruit = np.repeat(fruit.astype(np.int64), len(disc))
+    px = (px[:, None] + disc[None, :, 0]).ravel()
+    py = (py[:, None] + disc[None, :, 1]).ravel()
+    z = np.repeat(z, len(disc))
+    inside = (px >= 0) & (px < width) & (py >= 0) & (py < height)
+    fruit, px, py, z = fruit[inside], px[inside], py[inside], z[inside]
+    out = [None] * len(points_cam)
+    if not len(fruit):
+        return out
+    nf = len(points_cam)
+    x0 = np.full(nf, width)
+    y0 = np.full(nf, height)
+    x1 = np.zeros(nf, np.int64)
+    y1 = np.zeros(nf, np.int64)
+    np.minimum.at(x0, fruit, px)
+    np.minimum.at(y0, fruit, py)
+    np.maximum.at(x1, fruit, px + 1)
+    np.maximum.at(y1, fruit, py + 1)
+    w, h = np.maximum(x1 - x0, 0), np.maximum(y1 - y0, 0)
+    base = np.concatenate([[0], np.cumsum(w * h)])
+    buf = np.full(base[-1], np.inf)
+    np.minimum.at(buf, base[fruit] + (py - y0[fruit]) * w[fruit] + (px - x0[fruit]), z)
+    for f in np.unique(fruit):
+        d = buf[base[f] : base[f + 1]].reshape(h[f], w[f]).astype(np.float32)
+        out[f] = Silhouette(int(x0[f]), int(y0[f]), np.isfinite(d), d)
+    return out
+
+
+# --------------------------------------------------------------------------- 'ours' method
+
+
+def _round_up(n: int, steps_per_octave: int, minimum: int) -> int:
+    """Smallest value >= n on a grid of `steps_per_octave` (a power of 2) values per octave,
+    at least `minimum` (few distinct compiled shapes)."""
+    n = max(int(n), minimum)
+    shift = steps_per_octave.bit_length() - 1
+    step = 1 << max(0, (n - 1).bit_length() - 1 - shift)
+    return -(-n // step) * step
+
+
+def gaussian_silhouettes(fruits: list, camera: Camera, config) -> list:
+    """The 'ours' method: each fruit's own Gaussians rendered alone into a square crop around
+    them (its principal point shifted, `gsplat_jax.camera.crop_intrinsics`).
+
+    Args:
+      fruits: F `FruitGaussians` (or None for a fruit without Gaussians).
+      camera: the image's camera.
+
+    Returns:
+      F `Silhouette`s (None where the fruit covers no pixel of the image).
+    """
+    K = np.asarray(camera.K, np.float64)
+    pose = np.asarray(camera.cam_from_world, np.float64)
+    out = []
+    for fg in fruits:
+        out.append(None if fg is None else _render_one(fg, K, pose, camera, config))
+    return out
+
+
+def _render_one(fg: FruitGaussians, K, pose, camera: Camera, config) -> Silhouette | None:
+    live = fg.opacities > 0
+    cam = fg.means[live] @ pose[:3, :3].T + pose[:3, 3]
+    front = cam[:, 2] > config.near_m
+    if not np.any(front):
+        return None
+    cam = cam[front]
+    uv = cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    reach = 2.0 * fg.scales[live][front].max(-1) * K[0, 0] / cam[:, 2]
+    reach = np.minimum(reach, config.max_margin_px) + config.crop_margin_px
+    x0 = max(int(np.floor((uv[:, 0] - reach).min())), 0)
+    y0 = max(int(np.floor((uv[:, 1] - reach).min())), 0)
+    x1 = min(int(np.ceil((uv[:, 0] + reach).max())), camera.width)
+    y1 = min(int(np.ceil((uv[:, 1] + reach).max())), camera.height)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    side = _round_up(max(x1 - x0, y1 - y0), steps_per_octave=2, minimum=16)
+    crop_K = K - np.asarray([[0, 0, x0], [0, 0, y0], [0, 0, 0]], np.float64)
+    depth, alpha, _ = rendering.rasterization(
+        jnp.asarray(fg.means), jnp.asarray(fg.quats), jnp.asarray(fg.scales),
+        jnp.asarray(fg.opacities), jnp.zeros((len(fg.means), 1), jnp.float32),
+        jnp.asarray(pose, jnp.float32), jnp.asarray(crop_K, jnp.float32),
+        width=side, height=side, render_mode="ED", near_plane=config.near_m,
+    )  # fmt: skip
+    h, w = y1 - y0, x1 - x0
+    alpha = np.asarray(alpha[:h, :w, 0])
+    mask = alpha > config.alpha_threshold
+    if not mask.any():
+        return None
+    depth = np.where(mask, np.asarray(depth[:h, :w, 0]), np.inf).astype(np.float32)
+    return Silhouette(x0, y0, mask, depth, alpha.astype(np.float32))
+
+
+def silhouettes(method: str, points_cam: list, fruits_gaussians: list, camera: Camera, config):
+    """Dispatches to the configured method ('paper': points, 'ours': Gaussians)."""
+    if method == "paper":
+        return point_silhouettes(points_cam, camera.K, camera.width, camera.height, config)
+    if method == "ours":
+        if fruits_gaussians is None:
+            raise ValueError("occlusion method 'ours' needs the fruits' Gaussians")
+        return gaussian_silhouettes(fruits_gaussians, camera, config)
+    raise ValueError(f"occlusion method must be one of {METHODS}, got {method!r}")
+
+
+# --------------------------------------------------------------------------- rates
+
+
+def rates(sils: list, scene: SceneDepth, config, index=None):
+    """Occlusion of each fruit from its silhouette and the full splat's render.
+
+    Args:
+      sils: F `Silhouette`s or None.
+      scene: `scene_depth(...)` of the image.
+      index: [F] the fruits' indices in `scene.fruit_index` (the owner numbering); needed for
+        'ours' silhouettes with `config.visibility == 'share'`.
+
+    Returns:
+      occlusion [F] in [0, 1] (nan where None), fruit_px [F] int (s_T), bbox [F, 4] float
+      (x0, y0, x1, y1 pixel edges of the silhouette, end exclusive; nan where None),
+      occluded: F masks [h, w] bool (or None), aligned with the silhouettes.
+    """
+    n = len(sils)
+    occ = np.full(n, np.nan)
+    px = np.zeros(n, np.int64)
+    box = np.full((n, 4), np.nan)
+    occluded = [None] * n
+    tol = float(config.depth_tolerance_m)
+    for f, s in enumerate(sils):
+        if s is None:
+            continue
+        h, w = s.mask.shape
+        win = (slice(s.y0, s.y0 + h), slice(s.x0, s.x0 + w))
+        if s.alpha is not None and config.visibility == "share":
+            if scene.fruit_weight is None or index is None:
+                raise ValueError("visibility 'share' needs scene_depth(..., owner) and index")
+            mine = np.abs(scene.fruit_index[win] - (index[f] + 1)) < 0.5
+            share = np.where(mine, scene.fruit_weight[win], 0.0) / np.maximum(s.alpha, 1e-6)
+            occluded[f] = s.mask & (share < config.min_share)
+        elif s.alpha is None or config.visibility == "depth":
+            with np.errstate(invalid="ignore"):  # inf - inf off the mask
+                occluded[f] = s.mask & (s.depth - scene.depth[win] > tol)
+        else:
+            raise ValueError(f"visibility must be 'share' or 'depth', got {config.visibility!r}")
+        px[f] = int(s.mask.sum())
+        occ[f] = occluded[f].sum() / max(px[f], 1)
+        ys, xs = np.nonzero(s.mask)
+        box[f] = [s.x0 + xs.min(), s.y0 + ys.min(), s.x0 + xs.max() + 1, s.y0 + ys.max() + 1]
+    return occ, px, box, occluded
+
+
+# --------------------------------------------------------------------------- report
+
+
+def occlusion_report(estimates, truths, unoccluded_below: float = 0.02) -> dict:
+    """Agreement of estimated and true occlusion rates (both [L] in [0, 1]).
+
+    Returns:
+      dict(mae, bias (mean estimate - truth), mean_on_unoccluded (mean estimate where the
+      truth <= `unoccluded_below`), in percentage points, and n_labels, n_unoccluded).
+    """
+    est = np.asarray(estimates, np.float64)
+    tru = np.asarray(truths, np.float64)
+    if est.shape != tru.shape or est.ndim != 1:
+        raise ValueError(f"occlusion_report: estimates {est.shape} and truths {tru.shape}")
+    if not len(est):
+        raise ValueError("occlusion_report: no labels")
+    clear = tru <= unoccluded_below
+    return dict(
+        mae=float(100 * np.mean(np.abs(est - tru))),
+        bias=float(100 * np.mean(est - tru)),
+        mean_on_unoccluded=float(100 * est[clear].mean()) if clear.any() else float("nan"),
+        n_labels=int(len(est)),
+        n_unoccluded=int(clear.sum()),
+    )
+
+
+def write_report(path, reports: dict) -> None:
+    """Writes {method: occlusion_report(...)} as JSON, atomically."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(reports, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def write_scatter(path, results: dict) -> None:
+    """Scatter plot of estimated vs true occlusion (%), one panel per method.
+
+    results: {method: (estimates [L], truths [L])}; the PNG is written atomically.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(4.2 * len(results), 4.2), squeeze=False)
+    for ax, (name, (est, tru)) in zip(axes[0], results.items(), strict=True):
+        est, tru = 100 * np.asarray(est), 100 * np.asarray(tru)
+        r = occlusion_report(est / 100, tru / 100)
+        ax.scatter(tru, est, s=4, alpha=0.4)
+        ax.plot([0, 100], [0, 100], "k--", lw=0.8)
+        ax.set(xlim=(0, 100), ylim=(0, 100), xlabel="true occlusion (%)")
+        ax.set_ylabel("estimated occlusion (%)")
+        ax.set_title(f"{name}: mae {r['mae']:.1f}, bias {r['bias']:+.1f} (n={r['n_labels']})")
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)

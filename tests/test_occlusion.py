@@ -1,0 +1,175 @@
+"""Occlusion rates (`orchard.occlusion`): the point z-buffer against a slow reference, both
+methods on a fruit half behind a plane of Gaussians, the holes that make the paper's method
+read visible fruits as occluded, and the report."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from gsplat_jax import rendering
+from orchard import labels, occlusion
+from tests import fruit_scene as fs
+
+CENTER = (0.0, 0.0, 1.0)
+RADIUS = 0.04  # 24 px at f = 600, 1 m
+
+
+def _config(method, **kw):
+    c = occlusion.default_config()
+    c.method = method
+    c.update(kw)
+    return c
+
+
+def _slow_zbuffer(points, K, width, height, radius):
+    """Obvious z-buffer of one fruit over the whole image: every point, every disc pixel."""
+    depth = np.full((height, width), np.inf)
+    r = int(np.floor(radius))
+    for x, y, z in points:
+        if z <= 0.01:
+            continue
+        u, v = int(np.floor(K[0, 0] * x / z + K[0, 2])), int(np.floor(K[1, 1] * y / z + K[1, 2]))
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                inside = 0 <= u + dx < width and 0 <= v + dy < height
+                if dx * dx + dy * dy <= radius**2 and inside:
+                    depth[v + dy, u + dx] = min(depth[v + dy, u + dx], z)
+    return depth
+
+
+@pytest.mark.parametrize("radius", [0.0, 1.5])
+def test_point_silhouettes_match_a_slow_zbuffer(radius):
+    rng = np.random.default_rng(1)
+    cam = fs.camera(width=40, height=30, f=300.0)
+    fruits = [
+        rng.normal([0.02, 0.0, 1.0], 0.02, (150, 3)),
+        rng.normal([0.1, 0.05, 1.0], 0.03, (150, 3)),  # partly outside the image
+        rng.normal([0.0, 0.0, -1.0], 0.02, (20, 3)),  # behind the camera
+    ]
+    sils = occlusion.point_silhouettes(
+        fruits, cam.K, 40, 30, _config("paper", point_radius_px=radius)
+    )
+    assert sils[2] is None
+    for pts, s in zip(fruits[:2], sils[:2], strict=True):
+        ref = _slow_zbuffer(pts, cam.K, 40, 30, radius)
+        full = np.full((30, 40), np.inf)
+        h, w = s.mask.shape
+        full[s.y0 : s.y0 + h, s.x0 : s.x0 + w] = s.depth
+        np.testing.assert_allclose(full, ref, rtol=1e-6)
+        np.testing.assert_array_equal(np.isfinite(full), np.isfinite(ref))
+
+
+_PLANE = fs.plane_discs((-0.1, 0.0), (-0.1, 0.1), 0.9)
+
+
+def _half_scene():
+    """The fruit, and a plane of Gaussians at z = 0.9 hiding its left half (x < 0)."""
+    return fs.splat(fs.fruit_discs(CENTER, RADIUS), _PLANE)
+
+
+def _scene(g, fruit_ids):
+    """The full render of a splat whose Gaussians fruit_ids belong to fruit 0."""
+    owner = np.full(g.capacity, -1)
+    owner[fruit_ids] = 0
+    return occlusion.scene_depth(g, fs.camera(), occlusion.default_config(), owner)
+
+
+@pytest.fixture(scope="module")
+def half():
+    g, (fruit_ids, plane_ids) = _half_scene()
+    return g, fruit_ids, plane_ids, _scene(g, fruit_ids)
+
+
+@pytest.mark.parametrize(
+    "method,visibility,points", [("ours", "share", 1200), ("paper", "depth", 20000)]
+)
+def test_fruit_half_behind_a_plane_reads_half_occluded(half, method, visibility, points):
+    """The plane's edge is blurred by its Gaussians: its alpha is 0.5 about a pixel right of the
+    fruit's centre column, so a little more than half the fruit is hidden. 'share' finds
+    exactly the fruit pixels where the plane alone has alpha > 0.5; the depth test also counts
+    the plane's faint fringe (alpha > tol / gap, about 0.25 here) as occluding."""
+    g, fruit_ids, plane_ids, scene = half
+    cam = fs.camera()
+    config = _config(method, visibility=visibility)
+    ids = np.repeat(fruit_ids, -(-points // len(fruit_ids)))[:points]
+    cloud = fs.cloud(3, CENTER, RADIUS, points, (0.6, 0, -0.8), ids)
+    box = (np.asarray(CENTER), np.full(3, 2 * RADIUS), np.eye(3), np.asarray([1.0, 0, 0]))
+    fruits = labels.prepare_fruits([cloud], g if method == "ours" else None, [box], config)
+    lab = labels.image_labels(fruits, cam, scene, config)
+    assert len(lab) == 1
+    disc_px = np.pi * 24**2
+    assert 0.85 * disc_px < lab.fruit_px[0] < 1.2 * disc_px
+    np.testing.assert_allclose(lab.bbox2d[0], [7, 7, 57, 57], atol=1)
+    if method == "ours":
+        np.testing.assert_array_equal(np.nonzero(fruits.owner == 0)[0], fruit_ids)
+        plane, _ = fs.splat(_PLANE)
+        _, plane_alpha, _ = rendering.render(plane, cam, render_mode="ED")
+        (sil,) = occlusion.gaussian_silhouettes([fruits.gaussians[0]], cam, config)
+        h, w = sil.mask.shape
+        hidden = np.asarray(plane_alpha)[sil.y0 : sil.y0 + h, sil.x0 : sil.x0 + w, 0] > 0.5
+        assert lab.occlusion[0] == pytest.approx(hidden[sil.mask].mean(), abs=0.005)
+        assert 0.52 < lab.occlusion[0] < 0.58
+        config.visibility = "depth"
+        depth_test = labels.image_labels(fruits, cam, scene, config)
+        assert depth_test.occlusion[0] == pytest.approx(0.575, abs=0.02)
+    else:
+        assert lab.occlusion[0] == pytest.approx(0.575, abs=0.02)
+    # The calyx, on the visible right half, tilted towards the camera.
+    np.testing.assert_allclose(lab.calyx_uv[0], [32 + 600 * 0.024 / 0.968, 32], atol=1e-6)
+    assert lab.calyx_visible[0]
+
+
+def test_unoccluded_fruit_reads_visible_with_ours_but_not_with_a_holey_cloud():
+    g, (fruit_ids,) = fs.splat(fs.fruit_discs(CENTER, RADIUS))
+    cam = fs.camera()
+    scene = _scene(g, fruit_ids)
+    # Sparse points, one pixel each: the back of the fruit shows through the front's holes.
+    pts, _ = fs.sphere_points(CENTER, RADIUS, 1500)
+    sparse = _config("paper", point_radius_px=0.0)
+    sil = occlusion.point_silhouettes([pts], cam.K, 64, 64, sparse)
+    occ_sparse, _, _, _ = occlusion.rates(sil, scene, sparse)
+    assert occ_sparse[0] > 0.05
+    # A dense cloud with discs closes the holes; the fruit's own Gaussians have none.
+    dense = _config("paper", point_radius_px=1.0)
+    pts, _ = fs.sphere_points(CENTER, RADIUS, 20000)
+    occ_dense, _, _, _ = occlusion.rates(
+        occlusion.point_silhouettes([pts], cam.K, 64, 64, dense), scene, dense
+    )
+    assert occ_dense[0] < 0.02
+    for visibility in ("share", "depth"):
+        ours = _config("ours", visibility=visibility)
+        sil = occlusion.gaussian_silhouettes([occlusion.fruit_gaussians(g, fruit_ids)], cam, ours)
+        occ_ours, px, _, _ = occlusion.rates(sil, scene, ours, index=[0])
+        assert occ_ours[0] < 0.01
+        assert px[0] == pytest.approx(np.pi * 24**2, rel=0.12)
+
+
+def test_neighbours_recover_the_fruits_gaussians_of_an_imported_cloud():
+    g, (fruit_ids, plane_ids) = _half_scene()
+    means = np.asarray(g.means)
+    found = occlusion.neighbour_ids(cKDTree(means), means[fruit_ids], radius=0.003)
+    np.testing.assert_array_equal(found, fruit_ids)
+    with pytest.raises(ValueError, match="out of range"):
+        occlusion.fruit_gaussians(g, [len(means)])
+    fg = occlusion.fruit_gaussians(g, fruit_ids)
+    assert len(fg.means) >= len(fruit_ids) and np.count_nonzero(fg.opacities) == len(fruit_ids)
+
+
+def test_occlusion_report_and_its_files(tmp_path):
+    est, tru = [0.1, 0.5, 0.0, 0.9], [0.0, 0.6, 0.01, 0.9]
+    rep = occlusion.occlusion_report(est, tru)
+    assert rep["mae"] == pytest.approx((10 + 10 + 1 + 0) / 4)
+    assert rep["bias"] == pytest.approx((10 - 10 - 1 + 0) / 4)
+    assert rep["mean_on_unoccluded"] == pytest.approx(5.0)
+    assert (rep["n_labels"], rep["n_unoccluded"]) == (4, 2)
+    with pytest.raises(ValueError, match="estimates"):
+        occlusion.occlusion_report([0.1], [0.1, 0.2])
+    occlusion.write_report(tmp_path / "occlusion_report.json", {"ours": rep})
+    assert json.loads((tmp_path / "occlusion_report.json").read_text())["ours"] == rep
+    occlusion.write_scatter(tmp_path / "scatter.png", {"ours": (est, tru), "paper": (tru, tru)})
+    assert (tmp_path / "scatter.png").read_bytes()[:4] == b"\x89PNG"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["occlusion_report.json", "scatter.png"]
