@@ -1,0 +1,139 @@
+"""FreshNet quality targets, training throughput and time to reach the targets.
+
+    python -m benchmarks.freshnet --dataset=PATH [--variant=default] [--max-steps=N] \
+        [--batch-size=B] [--workdir=DIR] [--set key=value ...]
+
+Trains configs/train_freshnet.py (training occlusion limit 95%, testing 85%, as the paper) on a
+dataset folder and prints, for the test split (each member's best checkpoint by validation
+neutral F1), the issue's targets:
+
+  neutral F1 >= 0.95; centre error <= 5 mm; mean angle error >= 40% below the best
+  constant-axis baseline (the better of the zero axis and the mean training axis); median
+  angle error <= 15 deg on the fruits whose calyx pixel is visible;
+
+then the training throughput (samples per second, data loading included, compile and
+evaluations excluded) and, from the validation curve in WORKDIR/metrics.jsonl, the first
+step and wall time at which each target (and all of them) held. Without --dataset it says how
+to build the default synthetic orchard's dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import os
+import tempfile
+import time
+
+import jax
+from absl import logging
+
+from configs import train_freshnet
+from freshnet_jax.train import train_and_evaluate
+
+BUILD_HINT = """no --dataset given. Build the default synthetic orchard's datasets first:
+
+    python -m experiments.make_orchard --config=configs/orchard.py --workdir=ORCHARD
+    python -m experiments.train_splat --config=configs/train_splat.py --workdir=SPLAT \\
+        --config.data=ORCHARD
+    python -m experiments.build_dataset --config=configs/build_dataset.py --workdir=BUILD \\
+        --config.orchard=ORCHARD --config.splat=SPLAT/splat.ply
+
+then: python -m benchmarks.freshnet --dataset=BUILD/rendered (or BUILD/original)"""
+
+
+def targets(m: dict, prefix: str = "") -> dict[str, tuple[float, str, bool]]:
+    """{name: (value, target text, met)} for the metrics `m` (keys with `prefix`)."""
+    g = lambda k: float(m.get(prefix + k, float("nan")))  # noqa: E731
+    baseline = min(g("zero_axis_angle_error_deg"), g("constant_axis_angle_error_deg"))
+    return {
+        "neutral F1": (g("neutral_f1"), ">= 0.95", g("neutral_f1") >= 0.95),
+        "centre error mm": (g("position_error_mm"), "<= 5", g("position_error_mm") <= 5.0),
+        "angle error deg": (
+            g("angle_error_deg"),
+            f"<= {0.6 * baseline:.1f} (0.6 x {baseline:.1f} baseline)",
+            g("angle_error_deg") <= 0.6 * baseline,
+        ),  # fmt: skip
+        "calyx-visible median deg": (
+            g("angle_error_calyx_visible_median_deg"),
+            "<= 15",
+            g("angle_error_calyx_visible_median_deg") <= 15.0,
+        ),  # fmt: skip
+    }
+
+
+def time_to_targets(metrics_file: str, prefix: str) -> dict[str, tuple[int, float] | None]:
+    """First (step, wall seconds) of the validation rows at which each target held."""
+    first: dict[str, tuple[int, float] | None] = {}
+    with open(metrics_file) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    for row in rows:
+        if prefix + "neutral_f1" not in row:
+            continue
+        t = targets(row, prefix)
+        met = {name: ok for name, (_, _, ok) in t.items()}
+        met["all"] = all(met.values())
+        for name, ok in met.items():
+            if ok and first.get(name) is None:
+                first[name] = (row["step"], row["eval/wall_seconds"])
+            first.setdefault(name, None)
+    return first
+
+
+def _parse_sets(items):
+    out = {}
+    for item in items:
+        key, _, text = item.partition("=")
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    return out
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset", default="")
+    parser.add_argument("--variant", default="default", choices=("default", "smoke", "paper"))
+    parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--workdir", default=None, help="default: a temporary folder")
+    parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
+    args = parser.parse_args()
+    if not args.dataset:
+        raise SystemExit(BUILD_HINT)
+    logging.set_verbosity(logging.WARNING)
+    config = train_freshnet.get_config(args.variant)
+    config.dataset = args.dataset
+    if args.max_steps is not None:
+        config.max_steps = args.max_steps
+    if args.batch_size is not None:
+        config.data.batch_size = args.batch_size
+    config.update_from_flattened_dict(_parse_sets(args.set))
+    workdir = args.workdir or tempfile.mkdtemp(prefix="freshnet_bench_")
+    print(f"dataset {args.dataset}, variant {args.variant}, {config.max_steps} steps, batch "
+          f"{config.data.batch_size}, devices {jax.devices()}, workdir {workdir}")  # fmt: skip
+    start = time.perf_counter()
+    result = train_and_evaluate(config, workdir)
+    wall = time.perf_counter() - start
+    multi = len(result["members"]) > 1
+    for k, m in enumerate(result["members"]):
+        print(
+            f"\nmember {k}: train limit {m['train_occlusion_limit']}, seed {m['seed']}, "
+            f"test limit {m['test_occlusion_limit']}, best step {m['best_step']} (test split)"
+        )
+        for name, (value, goal, ok) in targets(m).items():
+            print(f"  {name:26s} {value:8.3f}  target {goal:34s} {'MET' if ok else 'missed'}")
+        prefix = f"eval/member_{k}/" if multi else "eval/"
+        reached = time_to_targets(os.path.join(workdir, "metrics.jsonl"), prefix)
+        for name, hit in reached.items():
+            when = "never (validation)" if hit is None else f"step {hit[0]}, {hit[1]:.0f} s"
+            print(f"  reached on validation: {name:26s} {when}")
+    sps = result["samples_per_second"]
+    print(f"\nthroughput {sps:.1f} samples/s (x{len(result['members'])} models), "
+          f"{result['steps']} steps, wall {wall:.0f} s")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
