@@ -246,8 +246,12 @@ def _ratio(num, den):
 
 
 def _f1(precision, recall):
-    if np.isnan(precision) or np.isnan(recall):
+    """Harmonic mean; with no predictions (precision NaN) or no labels (recall NaN) there is no
+    true positive, so F1 = 2TP / (2TP + FP + FN) is 0, and NaN only when both are empty."""
+    if np.isnan(precision) and np.isnan(recall):
         return float("nan")
+    if np.isnan(precision) or np.isnan(recall):
+        return 0.0
     return 2.0 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
 
 

@@ -473,3 +473,30 @@ def write_dataset_size_report(rows: Sequence, outdir, context: Mapping) -> pathl
     md += comparison_table(chosen[0], context) + "\n"
     md += "### Commands and configs\n\n" + _commands_and_configs(context)
     return write_section(outdir, "dataset_size", md)
+
+
+def verify_report(outdir, csv_names: Sequence[str] = ()) -> dict:
+    """Checks a written report: REPORT.md exists, every file it links to exists, every PNG
+    under outdir is a PNG, and each CSV of `csv_names` parses with at least one row.
+    Returns {csv name: row count}; raises ValueError naming the first problem."""
+    outdir = pathlib.Path(outdir)
+    md_path = outdir / "REPORT.md"
+    if not md_path.is_file():
+        raise ValueError(f"{md_path}: missing")
+    for link in re.findall(r"\]\(([^)#\s]+)\)", md_path.read_text()):
+        if "://" not in link and not (outdir / link).exists():
+            raise ValueError(f"{md_path}: links to missing file {link}")
+    for png in outdir.rglob("*.png"):
+        if png.read_bytes()[:8] != b"\x89PNG\r\n\x1a\n":
+            raise ValueError(f"{png}: not a PNG file")
+    counts = {}
+    for name in csv_names:
+        path = outdir / name
+        if not path.is_file():
+            raise ValueError(f"{path}: missing")
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        if not rows:
+            raise ValueError(f"{path}: no rows")
+        counts[name] = len(rows)
+    return counts

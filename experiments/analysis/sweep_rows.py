@@ -326,7 +326,19 @@ def occlusion_statistics(rows: Sequence[OcclusionRow], alpha: float = 0.05):
 def _tukey(samples: dict[str, np.ndarray], alpha: float):
     """stats.tukey_groups on {name: [N] samples} -> (p-values [G, G] in the order of `samples`,
     names in the best-performing group, {name: compact letters})."""
-    result = stats.tukey_groups(samples, alpha=alpha)
+    arrays = {n: np.asarray(v, np.float64).reshape(-1) for n, v in samples.items()}
+    if len({len(v) for v in arrays.values()}) == 1:
+        # Paired replicates: a resample with no test labels is NaN for every member; drop
+        # such resamples from all members alike, keeping the pairing.
+        keep = np.all(np.isfinite(np.stack(list(arrays.values()))), axis=0)
+        arrays = {n: v[keep] for n, v in arrays.items()}
+    if any(len(v) < 2 or not np.all(np.isfinite(v)) for v in arrays.values()) or len(arrays) < 2:
+        # Too few finite replicates to test (e.g. a test limit that leaves no labels): no
+        # significant differences, every member in the best group.
+        names = list(samples)
+        pvalues = np.full((len(names), len(names)), np.nan)
+        return pvalues, names, {n: "a" for n in names}
+    result = stats.tukey_groups(arrays, alpha=alpha)
     order = [list(result.names).index(n) for n in samples]
     pvalues = np.asarray(result.pvalues)[np.ix_(order, order)]
     return pvalues, list(result.best_group), dict(result.letters)

@@ -1,0 +1,83 @@
+"""The training sets of the dataset-size sweep: label-count subsets of the original and
+rendered datasets and their mixes (orchard.dataset_sampling), one cached stage each."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from experiments import stages
+from experiments.stages import Stage
+
+KINDS = ("original", "rendered", "mixed")
+
+
+def role_name(kind: str, fraction: float, seed: int) -> str:
+    return f"{kind}@{float(fraction):g}#{int(seed)}"
+
+
+def subset_stage(workdir, config, kind, fraction, seed, prepared, reference: int) -> Stage:
+    """A stage holding `dataset/`: `fraction` x `reference` train labels of `kind`."""
+    from orchard.dataset import read_dataset
+    from orchard.dataset_sampling import mix, subsample
+
+    limit = float(config.train_limit)
+    key = dict(kind=kind, fraction=float(fraction), seed=int(seed), limit=limit)
+    original_path, datasets = prepared["original"]
+    rendered_path, _ = prepared["rendered_full"]
+
+    def build(out: pathlib.Path):
+        original = read_dataset(original_path)
+        if kind == "mixed":
+            mix(original, read_dataset(rendered_path), out / "dataset", float(fraction),
+                reference_labels=reference, seed=int(seed), max_occlusion=limit)  # fmt: skip
+        else:
+            parent = original if kind == "original" else read_dataset(rendered_path)
+            subsample(parent, out / "dataset", float(fraction), reference_labels=reference,
+                      seed=int(seed), max_occlusion=limit)  # fmt: skip
+        return dict(train_labels=read_dataset(out / "dataset").num_labels("train", limit))
+
+    return stages.run_stage(workdir, "subset", key, build, (datasets,))
+
+
+def size_roles(workdir, config, prepared) -> tuple[dict, list[dict], int]:
+    """({role: (train dataset, stage, original test dataset)}, members, reference labels)."""
+    from orchard.dataset import read_dataset
+
+    original_path, _ = prepared["original"]
+    reference = read_dataset(original_path).num_labels("train", float(config.train_limit))
+    roles, members = {}, []
+    for kind in KINDS:
+        for fraction in config.fractions[kind]:
+            for seed in config.seeds:
+                stage = subset_stage(workdir, config, kind, fraction, seed, prepared, reference)
+                name = role_name(kind, fraction, seed)
+                roles[name] = (stage.path / "dataset", stage, original_path)
+                members.append(dict(source=kind, role=name, train_limit=float(config.train_limit),
+                                    seed=int(seed)))  # fmt: skip
+    return roles, members, reference
+
+
+def size_row(row: dict, roles: dict) -> dict:
+    """An evaluation row (experiments.sweep) as a dataset-size report row."""
+    kind, rest = row["role"].split("@")
+    _, stage, _ = roles[row["role"]]
+    return dict(
+        kind=kind,
+        fraction=float(rest.split("#")[0]),
+        train_labels=int(stage.info["summary"]["train_labels"]),
+        seed=row["seed"],
+        metrics=row["metrics"],
+        intervals=row["intervals"],
+        predicted_axes=row["predicted_axes"],
+        true_axes=row["true_axes"],
+    )
+
+
+def effort(prepared) -> dict:
+    """manual_annotations and labels_produced (all train labels of both sources), for the
+    annotation-effort table (paper Table 4)."""
+    datasets = prepared["datasets"]
+    build = json.loads((datasets.path / "build.json").read_text())
+    produced = sum(int(build[s]["labels"]) for s in ("original", "rendered") if s in build)
+    return dict(manual_annotations=int(build["num_annotations"]), labels_produced=produced)

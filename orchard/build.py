@@ -1,0 +1,285 @@
+"""Builds the labelled datasets of a scene from its trained splat and one 3D annotation per fruit
+(paper sections 2.1.3-2.1.4 and 2.3; issue 5).
+
+Inputs: a scene folder (`images/`, `sparse/0/`, `trees.json`; for the synthetic orchard also its
+truth `annotations.json` + meshes and `visibility.jsonl`), the trained splat (Inria PLY), and
+the 3D annotations: simulated from the splat's dense point cloud and the synthetic truth
+(`orchard.annotator`), or a user's annotation folder (`orchard.annotations.read_fruit_clouds`)
+or the authors' one-PLY-per-fruit layout (`import_fruit_folder`). Outputs, all under OUT:
+
+  dense_cloud.ply        the splat's dense point cloud (simulated annotations only)
+  annotations3d/         the 3D annotations actually used (one per fruit)
+  trees/tree_ID.ply      per-tree splats
+  original/              dataset of the photos: one masked image per tree present, optionally
+                         cut into patches (`config.patches`)
+  rendered/              dataset of the orbit views around every tree, from the tree's splat
+  occlusion_report.json  with the truth (synthetic scenes): both occlusion methods against
+  occlusion_scatter.png  the exact rates, on the labels of the whole photos
+  stats/SOURCE/          statistics and figures of each dataset (orchard.dataset_stats)
+  build.json             counts, timings and the annotation effort
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from absl import logging
+
+from gsplat_jax import pointcloud, rendering
+from gsplat_jax.camera import Camera
+from gsplat_jax.io import colmap, ply
+from gsplat_jax.io import scene as scene_io
+from gsplat_jax.progress import ProgressBar, write_json_atomic
+from orchard import annotations as ann
+from orchard import annotator, dataset_stats, labels, masking, occlusion, tree_splats, views
+from orchard.dataset import DatasetWriter, read_dataset
+
+SOURCES = ("simulate", "clouds", "paper_ply")
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """Every setting of the dataset build (configs/build_dataset.py embeds and varies it)."""
+    c = ml_collections.ConfigDict()
+    c.orchard = ""  # the scene: images/, sparse/0/, trees.json (+ the synthetic truth)
+    c.splat = ""  # the trained splat, Inria PLY
+    c.downscale = 1  # of the photos
+    c.annotations = dict(
+        source="simulate",  # or "clouds" (our folder format), "paper_ply" (the authors')
+        path="",  # the folder for "clouds" / "paper_ply"
+        num_points=2_000_000,  # dense cloud of the splat inside the tree boxes
+        seed=0,
+        tolerance_m=0.005,
+        min_points=50,
+    )
+    c.labels = occlusion.default_config()
+    c.masking = masking.default_config()
+    # Patches of the photos (paper: 4 x 5 patches of 1300 px); size 0 keeps whole photos.
+    c.patches = dict(rows=1, cols=1, size=0)
+    c.original = True
+    c.rendered = True
+    c.orbit = views.default_config()
+    return c
+
+
+def _trees_by_split(trees) -> dict:
+    out = {s: [] for s in ann.SPLITS}
+    for t in trees:
+        out[t.split].append(int(t.id))
+    return out
+
+
+def _to_uint8(rgb) -> np.ndarray:
+    return np.clip(np.round(np.asarray(rgb, np.float32) * 255.0), 0, 255).astype(np.uint8)
+
+
+def load_annotations(config, scene_dir: pathlib.Path, splat, trees, out: pathlib.Path):
+    """The 3D annotations (list[FruitCloud]) of `config.annotations`, written to
+    out/annotations3d; for simulated ones also out/dense_cloud.ply."""
+    a = config.annotations
+    if a.source == "simulate":
+        in_trees = np.zeros(splat.capacity, bool)
+        means = np.asarray(splat.means)
+        for t in trees:
+            in_trees |= pointcloud.in_box(means, t.center, t.size, t.rotation)
+        crop = dataclasses.replace(splat, alive=jnp.asarray(np.asarray(splat.alive) & in_trees))
+        cloud = pointcloud.sample_points(crop, int(a.num_points), seed=int(a.seed))
+        pointcloud.write_point_cloud(out / "dense_cloud.ply", cloud)
+        truth = ann.read_annotations(scene_dir / "annotations.json")
+        skipped: dict = {}
+        clouds = annotator.simulate_annotations(
+            cloud,
+            truth,
+            scene_dir,
+            annotator.AnnotatorConfig(
+                tolerance_m=float(a.tolerance_m), min_points=int(a.min_points), seed=int(a.seed)
+            ),
+            skipped=skipped,
+        )
+        logging.info("annotator: %d fruits annotated, %d skipped", len(clouds), len(skipped))
+    elif a.source == "clouds":
+        clouds = ann.read_fruit_clouds(a.path, trees)
+    elif a.source == "paper_ply":
+        clouds = ann.import_fruit_folder(a.path, trees)
+    else:
+        raise ValueError(f"annotations.source must be one of {SOURCES}, got {a.source!r}")
+    if not clouds:
+        raise ValueError(f"{scene_dir}: no fruit annotations (source {a.source!r})")
+    ann.write_fruit_clouds(out / "annotations3d", clouds, trees)
+    return clouds
+
+
+def _box_in_view(tree, camera: Camera) -> bool:
+    """Whether any part of a tree box may be in the camera's view (corners in front and their
+    projected bounds overlapping the image)."""
+    corners = np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5])).reshape(3, -1).T
+    world = tree.center + (corners * tree.size) @ np.asarray(tree.rotation).T
+    pose, K = np.asarray(camera.cam_from_world, np.float64), np.asarray(camera.K, np.float64)
+    cam = world @ pose[:3, :3].T + pose[:3, 3]
+    if np.all(cam[:, 2] <= 0.01):
+        return False
+    z = np.maximum(cam[:, 2], 0.01)
+    u, v = K[0, 0] * cam[:, 0] / z + K[0, 2], K[1, 1] * cam[:, 1] / z + K[1, 2]
+    return bool(
+        u.max() >= 0 and u.min() <= camera.width and v.max() >= 0 and v.min() <= camera.height
+    )
+
+
+def _render_depth(gaussians, camera: Camera):
+    """(expected depth [H, W], alpha [H, W]) of a splat."""
+    depth, alpha, _ = rendering.render(gaussians, camera, render_mode="ED")
+    return np.asarray(depth[..., 0], np.float32), np.asarray(alpha[..., 0], np.float32)
+
+
+def _photo_cameras(camera: Camera, patches) -> list[tuple[str, Camera, tuple]]:
+    """(suffix, camera, (x0, y0, size) or None) of the whole photo or of each patch."""
+    if int(patches.size) <= 0:
+        return [("", camera, None)]
+    corners = views.patch_grid(camera.width, camera.height, patches.rows, patches.cols,
+                               patches.size)  # fmt: skip
+    return [
+        (f"_p{k:02d}", views.patch_camera(camera, x0, y0, patches.size), (x0, y0, patches.size))
+        for k, (x0, y0) in enumerate(corners)
+    ]
+
+
+def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Path, truth=None):
+    """The dataset of masked (and patched) photos; with `truth` ({(image, fruit_id): rate}),
+    also the occlusion estimates of both methods on whole photos for the report."""
+    trees_by_id = {int(t.id): t for t in trees}
+    split_of = {int(t.id): t.split for t in trees}
+    other = "paper" if config.labels.method == "ours" else "ours"
+    other_cfg = ml_collections.ConfigDict(config.labels.to_dict())
+    other_cfg.method = other
+    estimates = {config.labels.method: [], other: [], "truth": []}
+    images = scene_io.load_images(scene)
+    cams = scene_io.cameras(scene)
+    bar = ProgressBar(len(cams))
+    with DatasetWriter(out, "original", "original", config.to_dict(),
+                       _trees_by_split(trees)) as writer:  # fmt: skip
+        for i, (name, photo_cam, image) in enumerate(zip(scene.names, cams, images, strict=True)):
+            stem = pathlib.Path(name).stem
+            for suffix, cam, patch in _photo_cameras(photo_cam, config.patches):
+                img = image if patch is None else views.crop_image(image, *patch)
+                sd = occlusion.scene_depth(splat, cam, config.labels, fruits.owner)
+                lab = labels.image_labels(fruits, cam, sd, config.labels)
+                if truth is not None and patch is None and len(lab):
+                    alt = labels.image_labels(fruits, cam, sd, other_cfg)
+                    alt_occ = dict(zip(alt.fruit_id.tolist(), alt.occlusion.tolist(), strict=True))
+                    for fid, occ in zip(lab.fruit_id.tolist(), lab.occlusion.tolist(), strict=True):
+                        key = (pathlib.Path(name).name, int(fid))
+                        if key in truth and fid in alt_occ:
+                            estimates[config.labels.method].append(occ)
+                            estimates[other].append(alt_occ[fid])
+                            estimates["truth"].append(truth[key])
+                renders = {
+                    tid: _render_depth(gs, cam)
+                    for tid, gs in tree_gs.items()
+                    if _box_in_view(trees_by_id[tid], cam)
+                }
+                for ti in masking.split_by_tree(img, sd.depth, renders, config.masking):
+                    writer.add(
+                        f"{stem}{suffix}_t{ti.tree:02d}", split_of[ti.tree], ti.tree, "original",
+                        ti.image, ti.depth, np.asarray(cam.K), np.asarray(cam.cam_from_world),
+                        lab.select(lab.tree == ti.tree), origin=f"{name}{suffix}",
+                    )  # fmt: skip
+            bar.update(i + 1, stage="original photos")
+    bar.close()
+    return estimates
+
+
+def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
+    """The dataset of orbit views around every tree, rendered from the tree's splat."""
+    jobs = []
+    for t in trees:
+        poses, K, width, height = views.orbit_cameras(t.center, config.orbit)
+        jobs += [(t, k, pose, K, width, height) for k, pose in enumerate(poses)]
+    bar = ProgressBar(len(jobs))
+    with DatasetWriter(out, "rendered", "rendered", config.to_dict(),
+                       _trees_by_split(trees)) as writer:  # fmt: skip
+        for j, (t, k, pose, K, width, height) in enumerate(jobs):
+            tid = int(t.id)
+            cam = Camera(jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32), width, height)
+            rgb, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+ED")
+            rgb, alpha = np.asarray(rgb), np.asarray(alpha[..., 0])
+            depth = np.where(alpha >= config.masking.alpha_threshold, rgb[..., 3], 0.0)
+            sd = occlusion.scene_depth(tree_gs[tid], cam, config.labels, fruits.owner)
+            lab = labels.image_labels(fruits, cam, sd, config.labels)
+            writer.add(
+                f"t{tid:02d}_v{k:05d}", t.split, tid, "rendered", _to_uint8(rgb[..., :3]), depth,
+                K, pose, lab.select(lab.tree == tid), origin=f"tree {tid} view {k}",
+            )  # fmt: skip
+            bar.update(j + 1, stage="orbit views")
+    bar.close()
+
+
+def _read_truth(scene_dir: pathlib.Path) -> dict | None:
+    path = scene_dir / "visibility.jsonl"
+    if not path.exists():
+        return None
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return {
+        (pathlib.Path(r["image"]).name, int(r["fruit_id"])): float(r["occlusion"]) for r in rows
+    }
+
+
+def build_datasets(config, out) -> dict:
+    """Runs the whole build into `out` (see the module docstring); returns the build summary."""
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene_dir = pathlib.Path(config.orchard)
+    timings = {}
+    t0 = time.perf_counter()
+    scene = colmap.load_colmap(scene_dir, downscale=int(config.downscale), test_every=0)
+    trees_path = scene_dir / "trees.json"
+    if not trees_path.exists():
+        raise ValueError(f"{scene_dir}: no trees.json (the tree boxes and their splits)")
+    trees = ann.read_trees(trees_path)
+    splat = ply.read_ply(config.splat)
+    timings["load_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    clouds = load_annotations(config, scene_dir, splat, trees, out)
+    fruits = labels.prepare_fruits(clouds, splat, config=config.labels)
+    tree_splats.write_tree_splats(splat, trees, out / "trees")
+    tree_gs = {int(t.id): tree_splats.tree_gaussians(splat, t, keep_capacity=True) for t in trees}
+    timings["annotations_s"] = time.perf_counter() - t0
+
+    summary = dict(num_annotations=len(clouds))
+    truth = _read_truth(scene_dir) if config.annotations.source == "simulate" else None
+    if config.original:
+        t0 = time.perf_counter()
+        estimates = build_original(config, scene, splat, fruits, trees, tree_gs,
+                                   out / "original", truth)  # fmt: skip
+        timings["original_s"] = time.perf_counter() - t0
+        if truth is not None and estimates["truth"]:
+            reports = {
+                m: occlusion.occlusion_report(
+                    np.asarray(estimates[m]), np.asarray(estimates["truth"])
+                )
+                for m in occlusion.METHODS
+            }
+            occlusion.write_report(out / "occlusion_report.json", reports)
+            occlusion.write_scatter(out / "occlusion_scatter.png", {
+                m: (np.asarray(estimates[m]), np.asarray(estimates["truth"]))
+                for m in occlusion.METHODS
+            })  # fmt: skip
+            summary["occlusion_report"] = reports
+    if config.rendered:
+        t0 = time.perf_counter()
+        build_rendered(config, fruits, trees, tree_gs, out / "rendered")
+        timings["rendered_s"] = time.perf_counter() - t0
+    for source in ("original", "rendered"):
+        if (out / source / "dataset.json").exists():
+            stats = dataset_stats.write_statistics(
+                read_dataset(out / source), out / "stats" / source, num_annotations=len(clouds)
+            )
+            summary[source] = stats["total"]
+    summary["timings"] = {k: round(v, 2) for k, v in timings.items()}
+    write_json_atomic(str(out / "build.json"), summary)
+    return summary
