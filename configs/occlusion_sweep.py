@@ -42,14 +42,16 @@ def common(variant: str) -> ml_collections.ConfigDict:
     c.members_per_run = 6
     c.report_test_limit = 0.85  # the test limit of each training run's own test_metrics.json
     if variant == "default":
+        # Sized for a 2-core CPU: see README.md for the run time and what the sizes cost.
         s = c.splat
-        s.downscale, s.max_steps, s.cap_max = 2, 3000, 150_000
-        s.mcmc.update(refine_start_steps=300, refine_every_steps=100, refine_stop_steps=2500)
-        s.sh_degree_interval_steps = 1000
+        s.downscale, s.max_steps, s.cap_max = 2, 2000, 150_000
+        s.mcmc.update(refine_start_steps=300, refine_every_steps=100, refine_stop_steps=1800)
         s.checkpoint_every_steps = 500
         t = c.train
-        t.max_steps, t.eval_every_steps, t.checkpoint_every_steps = 1500, 500, 500
-        t.optimizer.warmup_steps = 100
+        t.data.num_points, t.data.batch_size = 4096, 4
+        t.max_steps, t.eval_every_steps, t.checkpoint_every_steps = 400, 200, 200
+        t.log_every_steps = 20
+        t.optimizer.warmup_steps = 50
     elif variant == "smoke":
         c.scene.orchard.world.num_trees = 3  # a train, a val and a test tree
         s = c.splat

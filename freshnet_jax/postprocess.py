@@ -33,13 +33,23 @@ class Detections:
 def greedy_nms(centers, sizes, rotations, valid, iou_threshold: float, iou_fn=None):
     """Greedy NMS over K candidates already sorted by descending score.
 
-    centers, sizes: [K, 3]; rotations: [K, 3, 3]; valid: [K] bool -> keep [K] bool: candidate i
-    is kept when valid and its IoU with every kept candidate j < i is <= iou_threshold.
-    iou_fn: (centers_a, sizes_a, rotations_a, centers_b, sizes_b, rotations_b) -> [K, K];
-    default geometry.iou_3d.
+    centers, sizes: [..., K, 3]; rotations: [..., K, 3, 3]; valid: [..., K] bool -> keep
+    [..., K] bool: candidate i is kept when valid and its IoU with every kept candidate j < i is
+    <= iou_threshold. iou_fn: (centers_a, sizes_a, rotations_a, centers_b, sizes_b,
+    rotations_b) -> [..., K, K]; default geometry.iou_3d, called once on the whole batch (its
+    sparse path is much slower under vmap).
     """
     iou_fn = geometry.iou_3d if iou_fn is None else iou_fn
     iou = iou_fn(centers, sizes, rotations, centers, sizes, rotations)
+    flat_iou = iou.reshape((-1,) + iou.shape[-2:])
+    keep = jax.vmap(lambda m, v: _greedy(m, v, iou_threshold))(
+        flat_iou, valid.reshape(flat_iou.shape[:2])
+    )
+    return keep.reshape(valid.shape)
+
+
+def _greedy(iou, valid, iou_threshold: float):
+    """iou: [K, K]; valid: [K] -> keep [K] (see `greedy_nms`)."""
     k = valid.shape[0]
     earlier = jnp.arange(k)
 
@@ -66,20 +76,22 @@ def decode(outputs, config, iou_fn=None) -> Detections:
     scores = jax.nn.sigmoid(outputs.objectness)
     valid = outputs.location_valid.astype(bool) & (scores >= pc.score_threshold)
 
-    def one(centers, sizes, rotations, axes, scores, valid):
-        k = min(pc.pre_nms_topk, scores.shape[0])
-        top, idx = jax.lax.top_k(jnp.where(valid, scores, -1.0), k)
-        keep = greedy_nms(centers[idx], sizes[idx], rotations[idx], valid[idx], pc.nms_iou, iou_fn)
-        d = min(pc.max_detections, k)
-        best, sel = jax.lax.top_k(jnp.where(keep, top, -1.0), d)
-        pick = idx[sel]
-        out = (centers[pick], sizes[pick], rotations[pick], axes[pick], scores[pick], keep[sel])
-        pad = pc.max_detections - d
-        if pad:
-            out = tuple(jnp.concatenate([o, jnp.zeros((pad,) + o.shape[1:], o.dtype)]) for o in out)
-        return out
-
-    c, s, r, a, sc, v = jax.vmap(one)(centers, sizes, rotations, axes, scores, valid)
+    k = min(pc.pre_nms_topk, scores.shape[-1])
+    top, idx = jax.lax.top_k(jnp.where(valid, scores, -1.0), k)  # [B, K]
+    cand = [_take(x, idx) for x in (centers, sizes, rotations, axes, valid)]
+    keep = greedy_nms(*cand[:3], cand[4], pc.nms_iou, iou_fn)
+    d = min(pc.max_detections, k)
+    _, sel = jax.lax.top_k(jnp.where(keep, top, -1.0), d)  # [B, D]
+    out = [_take(x, sel) for x in cand[:4] + [top, keep]]
+    pad = pc.max_detections - d
+    if pad:
+        out = [jnp.pad(o, [(0, 0), (0, pad)] + [(0, 0)] * (o.ndim - 2)) for o in out]
+    c, s, r, a, sc, v = out
     return Detections(
         centers=c, sizes=s, rotations=r, axes=a, scores=jnp.where(v, sc, 0.0), valid=v
     )
+
+
+def _take(x, idx):
+    """x: [B, Q, ...], idx: [B, K] -> [B, K, ...]."""
+    return jax.vmap(lambda a, i: a[i])(x, idx)

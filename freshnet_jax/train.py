@@ -141,10 +141,15 @@ def make_train_step(model, optimizer, schedule, loss_config, mesh: Mesh):
 def make_forward(model, config):
     """Jitted (stacked variables [M, ...], batch) -> `postprocess.Detections` [M, B, ...]."""
 
-    def one(variables, batch):
-        return postprocess.decode(model.apply(variables, batch, train=False), config)
+    def forward(variables, batch):
+        outputs = jax.vmap(lambda v: model.apply(v, batch, train=False))(variables)
+        # Decode members and samples as one batch: the IoU of the NMS is much slower under vmap.
+        m, b = jax.tree.leaves(outputs)[0].shape[:2]
+        flat = jax.tree.map(lambda x: x.reshape((m * b,) + x.shape[2:]), outputs)
+        det = postprocess.decode(flat, config)
+        return jax.tree.map(lambda x: x.reshape((m, b) + x.shape[1:]), det)
 
-    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+    return jax.jit(forward)
 
 
 def predict_members(
