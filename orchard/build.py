@@ -218,7 +218,9 @@ def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
     bar.close()
 
 
-def _read_truth(scene_dir: pathlib.Path) -> dict | None:
+def read_truth(scene_dir: pathlib.Path) -> dict | None:
+    """{(image file name, fruit id): true occlusion} of a synthetic scene (visibility.jsonl),
+    or None for a scene without truth."""
     path = scene_dir / "visibility.jsonl"
     if not path.exists():
         return None
@@ -251,7 +253,7 @@ def build_datasets(config, out) -> dict:
     timings["annotations_s"] = time.perf_counter() - t0
 
     summary = dict(num_annotations=len(clouds))
-    truth = _read_truth(scene_dir) if config.annotations.source == "simulate" else None
+    truth = read_truth(scene_dir) if config.annotations.source == "simulate" else None
     if config.original:
         t0 = time.perf_counter()
         estimates = build_original(config, scene, splat, fruits, trees, tree_gs,

@@ -1,0 +1,122 @@
+r"""Labelling speed and occlusion accuracy of the annotation pipeline (orchard.build).
+
+  python -m benchmarks.labels --orchard=ORCHARD_DIR --splat=SPLAT_PLY [--photos=20] [--views=20]
+  python -m benchmarks.labels --orchard=ORCHARD_DIR --mesh-splat   # the near-perfect splat
+
+Prints labels per second with each occlusion method on the orchard's photos, orbit views
+rendered (RGB + expected depth + labels) per second, and the occlusion report of both methods
+against the orchard's exact truth (visibility.jsonl): mae, bias (percentage points) and the
+mean estimate on truly unoccluded fruits. The annotations are simulated on the splat's dense
+point cloud, as the dataset build does. With --mesh-splat the splat is built from the orchard's
+meshes (orchard.mesh_splat), which isolates the labelling from the reconstruction's errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import tempfile
+import time
+
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from gsplat_jax import rendering
+from gsplat_jax.camera import Camera
+from gsplat_jax.io import colmap, ply
+from gsplat_jax.io import scene as scene_io
+from orchard import annotations as ann
+from orchard import build, labels, occlusion, tree_splats, views
+
+
+def _mesh_splat(orchard_dir: pathlib.Path):
+    from orchard import mesh_splat, synthetic_world
+
+    doc = json.loads((orchard_dir / "orchard.json").read_text())
+    config = ml_collections.ConfigDict(doc["config"])
+    world = synthetic_world.build_world(config)
+    return mesh_splat.mesh_to_gaussians(world, config.render)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--orchard", required=True)
+    p.add_argument("--splat", default="")
+    p.add_argument("--mesh-splat", action="store_true")
+    p.add_argument("--photos", type=int, default=20)
+    p.add_argument("--views", type=int, default=20)
+    p.add_argument("--num-points", type=int, default=2_000_000)
+    args = p.parse_args()
+    orchard_dir = pathlib.Path(args.orchard)
+    config = build.default_config()
+    config.annotations.num_points = args.num_points
+    if args.mesh_splat:
+        t0 = time.perf_counter()
+        splat = _mesh_splat(orchard_dir)
+        print(f"mesh splat: {splat.capacity} Gaussians in {time.perf_counter() - t0:.1f} s")
+    elif args.splat:
+        splat = ply.read_ply(args.splat)
+    else:
+        p.error("give --splat=PLY or --mesh-splat")
+    scene = colmap.load_colmap(orchard_dir, test_every=0)
+    trees = ann.read_trees(orchard_dir / "trees.json")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        clouds = build.load_annotations(config, orchard_dir, splat, trees, pathlib.Path(tmp))
+        print(f"annotations: {len(clouds)} fruits in {time.perf_counter() - t0:.1f} s")
+    fruits = labels.prepare_fruits(clouds, splat, config=config.labels)
+    truth = build.read_truth(orchard_dir)
+    step = max(1, scene.num_images // args.photos)
+    idx = list(range(0, scene.num_images, step))[: args.photos]
+    cams = scene_io.cameras(scene, idx)
+    names = [pathlib.Path(scene.names[i]).name for i in idx]
+
+    results = {}
+    for method in occlusion.METHODS:
+        cfg = ml_collections.ConfigDict(config.labels.to_dict())
+        cfg.method = method
+        labels.image_labels(
+            fruits, cams[0], occlusion.scene_depth(splat, cams[0], cfg, fruits.owner), cfg
+        )  # warm-up
+        est, tru, count, t0 = [], [], 0, time.perf_counter()
+        for name, cam in zip(names, cams, strict=True):
+            sd = occlusion.scene_depth(splat, cam, cfg, fruits.owner)
+            lab = labels.image_labels(fruits, cam, sd, cfg)
+            count += len(lab)
+            for fid, occ in zip(lab.fruit_id.tolist(), lab.occlusion.tolist(), strict=True):
+                if (name, fid) in truth:
+                    est.append(occ)
+                    tru.append(truth[(name, fid)])
+        seconds = time.perf_counter() - t0
+        report = occlusion.occlusion_report(np.asarray(est), np.asarray(tru))
+        results[method] = report
+        print(f"{method:5s}: {count} labels on {len(cams)} photos in {seconds:.1f} s "
+              f"({count / seconds:.1f} labels/s, {seconds / len(cams):.2f} s/photo); "
+              f"mae {report['mae']:.2f}, bias {report['bias']:+.2f}, mean on unoccluded "
+              f"{report['mean_on_unoccluded']:.2f}% (n={report['n_labels']}, "
+              f"{report['n_unoccluded']} unoccluded)")  # fmt: skip
+
+    tree = trees[0]
+    gs = tree_splats.tree_gaussians(splat, tree, keep_capacity=True)
+    orbit = build.default_config().orbit
+    orbit.height_steps, orbit.roll_steps, orbit.pitch_steps, orbit.distance_steps = 1, 1, 1, 1
+    orbit.yaw_steps, orbit.scale = args.views, 0.25
+    poses, K, width, height = views.orbit_cameras(tree.center, orbit)
+    t0, count = None, 0
+    for k, pose in enumerate(poses):
+        if k == 1:
+            t0 = time.perf_counter()  # the first view compiles
+        cam = Camera(jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32), width, height)
+        rendering.render(gs, cam, render_mode="RGB+ED")
+        sd = occlusion.scene_depth(gs, cam, config.labels, fruits.owner)
+        count += len(labels.image_labels(fruits, cam, sd, config.labels))
+    seconds = time.perf_counter() - t0
+    print(f"orbit views: {len(poses) - 1} views of {width}x{height} in {seconds:.1f} s "
+          f"({(len(poses) - 1) / seconds:.2f} views/s with labels)")  # fmt: skip
+    print(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

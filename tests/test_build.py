@@ -1,0 +1,71 @@
+"""orchard.build: the dataset build from a scene, its splat and the 3D annotations."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from configs import build_dataset
+from gsplat_jax.io import ply
+from orchard import build
+from orchard.dataset import read_dataset
+
+
+def _config(scene, splat=""):
+    c = build_dataset.get_config("smoke")
+    c.orchard, c.splat = str(scene), str(splat)
+    return c
+
+
+def test_missing_trees_json_is_named(smoke_orchard, tmp_path):
+    scene = tmp_path / "scene"
+    shutil.copytree(smoke_orchard, scene, ignore=shutil.ignore_patterns("trees.json"))
+    with pytest.raises(ValueError, match="no trees.json"):
+        build.build_datasets(_config(scene, tmp_path / "x.ply"), tmp_path / "out")
+
+
+def test_unknown_annotation_source(smoke_orchard, tmp_path):
+    c = _config(smoke_orchard)
+    c.annotations.source = "guess"
+    with pytest.raises(ValueError, match="annotations.source"):
+        build.load_annotations(c, smoke_orchard, None, [], tmp_path)
+
+
+def test_read_truth_keys_by_image_and_fruit(smoke_orchard):
+    truth = build.read_truth(smoke_orchard)
+    first = json.loads((smoke_orchard / "visibility.jsonl").read_text().splitlines()[0])
+    assert truth[(first["image"], first["fruit_id"])] == first["occlusion"]
+
+
+@pytest.mark.slow
+def test_build_on_the_mesh_splat(smoke_orchard, tmp_path):
+    """The whole build on the smoke orchard's near-perfect mesh splat: both datasets, split by
+    tree, labels of the sample's tree only, black outside the tree mask, an occlusion report."""
+    from configs import orchard as orchard_config
+    from orchard import mesh_splat, synthetic_world
+
+    cfg = orchard_config.get_config("smoke")
+    splat = mesh_splat.mesh_to_gaussians(
+        synthetic_world.build_world(cfg), cfg.render, max_gaussians=60_000
+    )
+    ply.write_ply(tmp_path / "splat.ply", splat)
+    summary = build.build_datasets(_config(smoke_orchard, tmp_path / "splat.ply"), tmp_path / "b")
+    trees = json.loads((smoke_orchard / "trees.json").read_text())["trees"]
+    split_of = {t["id"]: t["split"] for t in trees}
+    for source in ("original", "rendered"):
+        ds = read_dataset(tmp_path / "b" / source)
+        assert len(ds.samples) > 0
+        for s in ds.samples:
+            assert s.split == split_of[s.tree]
+            lab = ds.labels(s)
+            assert np.all(lab.tree == s.tree)
+            assert np.all((lab.occlusion >= 0) & (lab.occlusion <= 1))
+        if source == "original":
+            s = ds.samples[0]
+            img, depth = ds.image(s), ds.depth(s)
+            assert np.all(img[depth == 0] == 0)  # masked pixels are black and have no depth
+    report = json.loads((tmp_path / "b" / "occlusion_report.json").read_text())
+    assert set(report) == {"paper", "ours"} and report["ours"]["n_labels"] > 0
+    assert summary["num_annotations"] > 0
+    assert (tmp_path / "b" / "annotations3d" / "annotations3d.json").exists()

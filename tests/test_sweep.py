@@ -1,0 +1,101 @@
+"""experiments.sweep / subsets / pipeline: how members group into vmapped chunks, which chunks a
+process runs, member thresholds, configs, and the user-scene checks."""
+
+import json
+
+import ml_collections
+import pytest
+
+from configs import dataset_size_sweep, occlusion_sweep
+from experiments import pipeline, subsets, sweep
+
+
+def _members():
+    return [
+        dict(source=s, role=s, train_limit=lim, seed=0)
+        for s in ("original", "rendered")
+        for lim in (1.0, 0.95, 0.85)
+    ]
+
+
+def test_chunks_group_by_role_in_order():
+    chunks = sweep.chunks(_members(), 2)
+    assert [[m["role"] for m in c] for c in chunks] == [
+        ["original", "original"], ["original"], ["rendered", "rendered"], ["rendered"]
+    ]  # fmt: skip
+    assert [m["train_limit"] for m in chunks[0] + chunks[1]] == [1.0, 0.95, 0.85]
+
+
+def test_select_all_one_member_or_merge():
+    c = ml_collections.ConfigDict(dict(sweep_index=-1, merge=False, members_per_run=6))
+    assert len(sweep.select(_members(), c)) == 2
+    c.sweep_index = 4
+    assert sweep.select(_members(), c) == [[_members()[4]]]
+    c.sweep_index = 6
+    with pytest.raises(ValueError, match="sweep_index=6"):
+        sweep.select(_members(), c)
+    c.sweep_index, c.merge = -1, True
+    assert sweep.select(_members(), c) == [[m] for m in _members()]
+
+
+def test_member_thresholds_read_each_members_file(tmp_path):
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "test_metrics.json").write_text(json.dumps(dict(score_threshold=0.3)))
+    assert sweep.member_thresholds(tmp_path, 1) == [0.3]
+    for k, t in enumerate((0.2, 0.7)):
+        (tmp_path / "eval" / f"member_{k}").mkdir()
+        (tmp_path / "eval" / f"member_{k}" / "test_metrics.json").write_text(
+            json.dumps(dict(score_threshold=t))
+        )
+    assert sweep.member_thresholds(tmp_path, 2) == [0.2, 0.7]
+
+
+def test_train_config_carries_members_and_limits():
+    config = occlusion_sweep.get_config("smoke")
+    chunk = _members()[:2]
+    cfg = sweep.train_config(config, "/data/x", chunk)
+    assert cfg.dataset == "/data/x" and cfg.sweep_index == -1
+    assert [m["train_occlusion_limit"] for m in cfg.sweep.members] == [1.0, 0.95]
+    assert cfg.test_occlusion_limit == config.report_test_limit
+
+
+@pytest.mark.parametrize("variant", ["default", "smoke", "paper"])
+def test_configs_build(variant):
+    occ = occlusion_sweep.get_config(variant)
+    assert set(occ.sources) == {"original", "rendered"} and len(occ.test_limits) >= 3
+    size = dataset_size_sweep.get_config(variant)
+    assert set(size.fractions) == set(subsets.KINDS)
+    with pytest.raises(ValueError, match="unknown"):
+        occlusion_sweep.get_config("nope")
+
+
+def test_paper_grids():
+    occ = occlusion_sweep.get_config("paper")
+    assert tuple(occ.train_limits) == (1.0, 0.95, 0.85, 0.75, 0.65, 0.55)
+    assert len(occ.test_limits) == 13
+    size = dataset_size_sweep.get_config("paper")
+    assert tuple(size.fractions.mixed) == (0.25, 0.5, 1.0, 2.0, 3.0, 4.0, 5.0)
+
+
+def test_role_names_round_trip():
+    row = dict(role=subsets.role_name("mixed", 2.0, 1), seed=1, metrics={}, intervals={},
+               predicted_axes=[], true_axes=[])  # fmt: skip
+
+    class _Stage:
+        info = dict(summary=dict(train_labels=123))
+
+    out = subsets.size_row(row, {row["role"]: (None, _Stage(), None)})
+    assert (out["kind"], out["fraction"], out["train_labels"]) == ("mixed", 2.0, 123)
+
+
+def test_user_scene_and_splat_errors(tmp_path):
+    config = occlusion_sweep.get_config("smoke")
+    config.scene.kind, config.scene.path = "colmap", str(tmp_path)
+    with pytest.raises(ValueError, match="images/ and sparse/0/"):
+        pipeline.scene_stage(tmp_path / "work", config)
+    config.scene.kind = "nerf"
+    with pytest.raises(ValueError, match="'synthetic' or 'colmap'"):
+        pipeline.scene_stage(tmp_path / "work", config)
+    config.splat_ply = str(tmp_path / "missing.ply")
+    with pytest.raises(ValueError, match="does not exist"):
+        pipeline.splat_stage(tmp_path / "work", config, tmp_path, None)
