@@ -138,11 +138,11 @@ class Renderer:
             np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         ).astype(np.float32)
         self.sun = shading.sun_direction(rc)
-        self.public_fruit = np.where(
-            world.face_fruit >= 0,
-            np.where(world.fruits.annotated[np.maximum(world.face_fruit, 0)], world.face_fruit, -1),
-            -1,
-        ).astype(np.int32)
+        # Faces of annotated fruit keep their fruit id, all others -1 (also a world without fruit).
+        annotated = np.zeros(len(world.face_fruit), bool)
+        has_fruit = world.face_fruit >= 0
+        annotated[has_fruit] = np.asarray(world.fruits.annotated, bool)[world.face_fruit[has_fruit]]
+        self.public_fruit = np.where(annotated, world.face_fruit, -1).astype(np.int32)
         self._fruit_scenes: dict[int, Intersector] = {}
 
     def trace(self, origins, dirs, tfar=None):

@@ -124,3 +124,12 @@ def test_sky_has_no_depth_and_rgb_is_deterministic():
     assert sky.any() and np.all(a.depth[sky] == 0) and np.all(a.depth[~sky] > 0)
     assert np.all(a.fruit[sky] == -1)
     assert a.rgb.std() > 10, "textured"
+
+
+def test_a_world_without_fruit_renders():
+    pv, pf = _plane_with_hole(HOLE, PLANE_Z)
+    world = sw.custom_world([dict(vertices=pv, faces=pf, material=sw.POST)])
+    renderer = sr.Renderer(world, orchard_config.get_config("smoke").render)
+    out = renderer.render(K, np.eye(4), W, H)
+    assert np.all(renderer.public_fruit == -1)
+    assert np.isfinite(out.depth[H // 2, 0]) and out.depth[H // 2, 0] > 0
