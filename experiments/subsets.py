@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import pathlib
 
+from absl import logging
+
 from experiments import stages
 from experiments.stages import Stage
 
@@ -14,6 +16,21 @@ KINDS = ("original", "rendered", "mixed")
 
 def role_name(kind: str, fraction: float, seed: int) -> str:
     return f"{kind}@{float(fraction):g}#{int(seed)}"
+
+
+def feasible_fraction(kind: str, fraction: float, original: int, rendered: int, reference: int):
+    """`fraction`, or the largest normalised label count the parents can give when they hold
+    fewer labels (orchard.dataset_sampling.mix: half original up to 2.0, all of it beyond,
+    the rest rendered). original, rendered: their train labels; reference: the normalising
+    count. A small margin keeps sample-granular draws inside what exists."""
+    ref = max(int(reference), 1)
+    if kind == "original":
+        most = original / ref
+    elif kind == "rendered":
+        most = rendered / ref
+    else:
+        most = (original + rendered) / ref if rendered > original else 2.0 * rendered / ref
+    return min(float(fraction), 0.98 * most)
 
 
 def subset_stage(workdir, config, kind, fraction, seed, prepared, reference: int) -> Stage:
@@ -27,15 +44,20 @@ def subset_stage(workdir, config, kind, fraction, seed, prepared, reference: int
     rendered_path, _ = prepared["rendered_full"]
 
     def build(out: pathlib.Path):
-        original = read_dataset(original_path)
+        original, rendered = read_dataset(original_path), read_dataset(rendered_path)
+        f = feasible_fraction(kind, float(fraction), original.num_labels("train", limit),
+                              rendered.num_labels("train", limit), reference)  # fmt: skip
+        if f < float(fraction):
+            logging.warning("subset %s x%g: only x%.3f of the reference labels exist; using it",
+                            kind, fraction, f)  # fmt: skip
         if kind == "mixed":
-            mix(original, read_dataset(rendered_path), out / "dataset", float(fraction),
-                reference_labels=reference, seed=int(seed), max_occlusion=limit)  # fmt: skip
+            mix(original, rendered, out / "dataset", f, reference_labels=reference,
+                seed=int(seed), max_occlusion=limit)  # fmt: skip
         else:
-            parent = original if kind == "original" else read_dataset(rendered_path)
-            subsample(parent, out / "dataset", float(fraction), reference_labels=reference,
-                      seed=int(seed), max_occlusion=limit)  # fmt: skip
-        return dict(train_labels=read_dataset(out / "dataset").num_labels("train", limit))
+            subsample(original if kind == "original" else rendered, out / "dataset", f,
+                      reference_labels=reference, seed=int(seed), max_occlusion=limit)  # fmt: skip
+        labels = read_dataset(out / "dataset").num_labels("train", limit)
+        return dict(train_labels=labels, fraction=f)
 
     return stages.run_stage(workdir, "subset", key, build, (datasets,))
 
@@ -64,7 +86,7 @@ def size_row(row: dict, roles: dict) -> dict:
     _, stage, _ = roles[row["role"]]
     return dict(
         kind=kind,
-        fraction=float(rest.split("#")[0]),
+        fraction=float(stage.info["summary"].get("fraction", rest.split("#")[0])),
         train_labels=int(stage.info["summary"]["train_labels"]),
         seed=row["seed"],
         metrics=row["metrics"],

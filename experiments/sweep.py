@@ -111,20 +111,19 @@ def evaluate_member(pairs, train_set, member, config, threshold: float) -> list[
         intervals = stats.percentile_interval(
             {k: v for k, v in reps.items() if k != "per_bin"}, float(boot.confidence)
         )
-        rows.append(
-            dict(
-                source=member["source"],
-                role=member["role"],
-                train_limit=member["train_limit"],
-                seed=member["seed"],
-                test_limit=float(limit),
-                metrics={k: v for k, v in values.items() if k != "per_bin"},
-                intervals=intervals,
-                replicates={k: reps[k] for k in REPLICATED},
-                per_bin=values["per_bin"],
-                **{k: member[k] for k in member.get("extra", ())},
-            )  # fmt: skip
-        )
+        row = dict(
+            source=member["source"], role=member["role"], train_limit=member["train_limit"],
+            seed=member["seed"], test_limit=float(limit),
+            metrics={k: v for k, v in values.items() if k != "per_bin"},
+            intervals=intervals, replicates={k: reps[k] for k in REPLICATED},
+            per_bin=values["per_bin"],
+        )  # fmt: skip
+        if config.get("record_axes", False):
+            # The matched fruits' predicted and true axes (orientation distributions).
+            row["predicted_axes"], row["true_axes"] = metrics.matched_axes(
+                records, score_threshold=threshold
+            )
+        rows.append(row)
     return rows
 
 

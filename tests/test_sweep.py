@@ -99,3 +99,13 @@ def test_user_scene_and_splat_errors(tmp_path):
     config.splat_ply = str(tmp_path / "missing.ply")
     with pytest.raises(ValueError, match="does not exist"):
         pipeline.splat_stage(tmp_path / "work", config, tmp_path, None)
+
+
+def test_feasible_fraction_caps_at_what_the_parents_hold():
+    assert subsets.feasible_fraction("original", 0.5, 100, 50, 100) == 0.5
+    assert subsets.feasible_fraction("rendered", 1.0, 100, 50, 100) == pytest.approx(0.49)
+    # mixed: half and half up to 2.0; with fewer rendered than original labels the rendered
+    # half limits it, with more the whole of both does.
+    assert subsets.feasible_fraction("mixed", 2.0, 100, 50, 100) == pytest.approx(0.98)
+    assert subsets.feasible_fraction("mixed", 5.0, 100, 300, 100) == pytest.approx(3.92)
+    assert subsets.feasible_fraction("mixed", 3.0, 100, 300, 100) == 3.0
