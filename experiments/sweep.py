@@ -15,11 +15,11 @@ import json
 import pathlib
 
 import ml_collections
-import numpy as np
 from absl import logging
 
 from experiments import stages
 from experiments.stages import Stage
+from gsplat_jax.progress import to_jsonable
 
 REPLICATED = ("f1", "neutral_f1")
 
@@ -67,16 +67,6 @@ def train_stage(workdir, config, chunk, dataset_path, parent: Stage) -> Stage:
         return dict(steps=result["steps"], samples_per_second=result["samples_per_second"])
 
     return stages.run_stage(workdir, "train", key, build, (parent,))
-
-
-def _plain(x):
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    if isinstance(x, np.ndarray | list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
 
 
 def member_thresholds(train_dir: pathlib.Path, num: int) -> list[float]:
@@ -147,7 +137,7 @@ def eval_stage(workdir, config, chunk, dataset_path, train: Stage, test_path=Non
         for member, var, t in zip(chunk, variables, thresholds, strict=True):
             pairs = train_lib.predict(var, cfg, dataset, "test")
             rows += evaluate_member(pairs, train_set, member, config, t)
-        text = "".join(json.dumps(_plain(r)) + "\n" for r in rows)
+        text = "".join(json.dumps(to_jsonable(r)) + "\n" for r in rows)
         (out / "rows.jsonl").write_text(text)
         return dict(rows=len(rows))
 

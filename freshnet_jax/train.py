@@ -41,7 +41,7 @@ from freshnet_jax.train_state import (
     sweep_members,
     update_best,
 )
-from gsplat_jax.progress import MetricsWriter, ProgressBar, write_json_atomic
+from gsplat_jax.progress import MetricsWriter, ProgressBar, to_jsonable, write_json_atomic
 from gsplat_jax.train_state import checkpoint_manager, restore_or_none, save_args
 from orchard.dataset import Dataset, read_dataset
 
@@ -228,17 +228,6 @@ def constant_axis(dataset: Dataset, occlusion_limit: float) -> np.ndarray:
     return mean / norm
 
 
-def _plain(obj):
-    """JSON-ready copy: numpy scalars / arrays to Python numbers / lists."""
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray | np.generic | jax.Array):
-        return np.asarray(obj).tolist()
-    return obj
-
-
 def _prefix(name: str, k: int, num: int) -> str:
     return f"{name}/" if num == 1 else f"{name}/member_{k}/"
 
@@ -394,7 +383,7 @@ def train_and_evaluate(
     tests = evaluate_members(forward, state, config, dataset, "test", members, axes, mesh, True)
     os.makedirs(os.path.join(workdir, "eval"), exist_ok=True)
     for k, (member, r) in enumerate(zip(members, tests, strict=True)):
-        r = _plain(dict(r, **member, test_occlusion_limit=config.test_occlusion_limit,
+        r = to_jsonable(dict(r, **member, test_occlusion_limit=config.test_occlusion_limit,
                         best_step=int(state.best_step[k]),
                         val_neutral_f1=float(state.best_metric[k])))  # fmt: skip
         result["members"].append(r)

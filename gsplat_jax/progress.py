@@ -8,6 +8,8 @@ import os
 import sys
 import time
 
+import numpy as np
+
 
 class ProgressBar:
     """`[#####.....] 120/1000 key=value ... s/step` on stderr, redrawn at most 4x a second."""
@@ -74,6 +76,18 @@ def _jsonable(v):
         return float(v)
     except (TypeError, ValueError):
         return v
+
+
+def to_jsonable(obj):
+    """JSON-ready copy of nested dicts / lists / tuples: numpy and jax arrays and scalars become
+    Python numbers and lists, dict keys strings."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(v) for v in obj]
+    if hasattr(obj, "__array__"):
+        return np.asarray(obj).tolist()
+    return obj
 
 
 def write_json_atomic(path: str, obj) -> None:
