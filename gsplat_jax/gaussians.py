@@ -113,16 +113,52 @@ def from_points(
     else:
         mean_dist = np.full((p,), 0.01, np.float32)
     scale = np.maximum(mean_dist, 1e-7) * scale_multiplier
-    pad = capacity - p
-    sh = np.zeros((capacity, sh_lib.num_sh_bases(sh_degree), 3), np.float32)
-    sh[:p, 0] = sh_lib.rgb_to_sh0(rgb)
-    quats = np.zeros((capacity, 4), np.float32)
+    sh = np.zeros((p, sh_lib.num_sh_bases(sh_degree), 3), np.float32)
+    sh[:, 0] = sh_lib.rgb_to_sh0(rgb)
+    quats = np.zeros((p, 4), np.float32)
     quats[:, 0] = 1.0
-    return from_activated(
-        means=np.concatenate([points, np.zeros((pad, 3), np.float32)]),
-        quats=quats,
-        scales=np.concatenate([np.repeat(scale[:, None], 3, 1), np.full((pad, 3), 1e-3)]),
-        opacities=np.concatenate([np.full((p,), opacity), np.full((pad,), 1e-6)]),
-        sh=sh,
-        alive=np.arange(capacity) < p,
+    alive = from_activated(
+        means=points, quats=quats, scales=np.repeat(scale[:, None], 3, 1),
+        opacities=np.full((p,), opacity), sh=sh,
+    )  # fmt: skip
+    return pad(alive, capacity)
+
+
+# What a dead slot holds: unit quaternion, 1 mm scales, opacity 1e-6, zero SH (never rendered).
+_DEAD_LOG_SCALE = float(np.log(1e-3))
+_DEAD_LOGIT = float(np.log(1e-6) - np.log1p(-1e-6))
+
+
+def pad(gaussians: Gaussians, capacity: int) -> Gaussians:
+    """`gaussians` followed by dead slots up to `capacity` (>= its capacity); the slots it had
+    keep their indices."""
+    n = gaussians.capacity
+    if capacity < n:
+        raise ValueError(f"capacity {capacity} is smaller than the {n} slots")
+    extra = capacity - n
+
+    def grow(leaf, value):
+        tail = jnp.full((extra,) + leaf.shape[1:], value, leaf.dtype)
+        return jnp.concatenate([leaf, tail])
+
+    quats = jnp.zeros((extra, 4), gaussians.quats.dtype).at[:, 0].set(1.0)
+    return Gaussians(
+        means=grow(gaussians.means, 0.0),
+        quats=jnp.concatenate([gaussians.quats, quats]),
+        log_scales=grow(gaussians.log_scales, _DEAD_LOG_SCALE),
+        opacity_logits=grow(gaussians.opacity_logits, _DEAD_LOGIT),
+        sh=grow(gaussians.sh, 0.0),
+        alive=grow(gaussians.alive, False),
     )
+
+
+def map_slots(fn, tree, n: int):
+    """`fn` applied to the leaves of `tree` with leading dimension n, one row per Gaussian slot
+    (such as optax's Adam moments); other leaves (step counts) are returned unchanged."""
+
+    def apply(leaf):
+        if not hasattr(leaf, "shape") or len(leaf.shape) == 0 or leaf.shape[0] != n:
+            return leaf
+        return fn(leaf)
+
+    return jax.tree_util.tree_map(apply, tree)

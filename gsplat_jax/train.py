@@ -1,12 +1,15 @@
 """3DGS training with MCMC densification: `train_and_evaluate(config, workdir)`.
 
-Posed photos (COLMAP model or nerfstudio transforms.json) -> Gaussians at fixed capacity
-`cap_max`, initialised on the SfM points (or at random in the scene bounds), optimised with
+Posed photos (COLMAP model or nerfstudio transforms.json) -> at most `cap_max` Gaussians,
+initialised on the SfM points (or at random in the scene bounds), optimised with
 0.8 L1 + 0.2 (1 - SSIM) + the MCMC opacity and scale regularisers, densified by MCMC
 relocation / growth with noise injection, optionally refining the training camera poses.
 One jitted step serves every image: photos are padded to the largest size and a mask keeps
 the padding out of the loss; the SH degree grows through a coefficient mask, so nothing
-recompiles when it does. Checkpoints (orbax) resume automatically from the workdir.
+recompiles when it does. The Gaussians live in a fixed-size pytree with an alive mask whose
+size follows the growth in a few steps (`train_state.working_capacity`, 2 sizes per octave up
+to cap_max): the step compiles once per size, and no step pays for slots growth will not
+reach soon. Checkpoints (orbax) resume automatically from the workdir.
 
 Writes WORKDIR/metrics.jsonl, WORKDIR/checkpoints/, WORKDIR/eval/ (metrics.json, renders
 beside the photos, expected-depth PNGs) and WORKDIR/splat.ply.
@@ -41,7 +44,15 @@ from gsplat_jax.progress import MetricsWriter, ProgressBar, write_json_atomic
 from gsplat_jax.rendering import rasterization, round_up_capacity
 from gsplat_jax.strategy import mcmc
 from gsplat_jax.train_eval import evaluate
-from gsplat_jax.train_state import TrainState, checkpoint_manager, restore_or_none, save_args
+from gsplat_jax.train_state import (
+    TrainState,
+    capacity_of,
+    checkpoint_manager,
+    pad_state,
+    restore_or_none,
+    save_args,
+    working_capacity,
+)
 
 
 def mcmc_config(config) -> mcmc.MCMCConfig:
@@ -97,7 +108,8 @@ def padded_photos(scene: SceneData, indices) -> Photos:
 
 
 def init_gaussians(config, scene: SceneData, extent: float, key) -> Gaussians:
-    """Gaussians on the SfM points ('sfm') or uniform in the camera bounds ('random')."""
+    """Gaussians on the SfM points ('sfm') or uniform in the camera bounds ('random'), in a
+    pytree of the working capacity for that many (`train_state.working_capacity`)."""
     if config.init == "sfm" and scene.points.shape[0] > 0:
         points, colors = scene.points, scene.colors
     elif config.init in ("sfm", "random"):
@@ -111,8 +123,9 @@ def init_gaussians(config, scene: SceneData, extent: float, key) -> Gaussians:
     if points.shape[0] > config.cap_max:
         pick = np.random.default_rng(config.seed).choice(points.shape[0], config.cap_max, False)
         points, colors = points[pick], colors[pick]
+    capacity = working_capacity(points.shape[0], config.cap_max, config.mcmc.grow_rate)
     return from_points(
-        points, colors, capacity=config.cap_max, sh_degree=config.sh_degree,
+        points, colors, capacity=capacity, sh_degree=config.sh_degree,
         opacity=config.init_opacity, scale_multiplier=config.init_scale,
     )  # fmt: skip
 
@@ -242,7 +255,7 @@ def train_and_evaluate(
         step=jnp.int32(0),
     )  # fmt: skip
     manager = checkpoint_manager(os.path.join(workdir, "checkpoints"), config)
-    restored = restore_or_none(manager, state)
+    restored = restore_or_none(manager, state, slots=True)
     if restored is not None:
         state = restored
         logging.info("resumed from step %d", int(state.step))
@@ -270,6 +283,9 @@ def train_and_evaluate(
             continue
         if int(metrics["num_intersections"]) > 0.9 * capacity:
             capacity = round_up_capacity(int(metrics["num_intersections"]) * 5 // 4)
+        slots = working_capacity(int(metrics["num_alive"]), config.cap_max, config.mcmc.grow_rate)
+        if slots > capacity_of(state):  # room for the next growth (compiles the step once more)
+            state = pad_state(state, slots)
         step = int(state.step)
         if t_start is None:
             t_start, first_step = time.perf_counter(), step

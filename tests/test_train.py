@@ -31,13 +31,24 @@ FIT_PSNR_MIN = 24.0  # measured 27.4 dB (2-core CPU, 150 steps); 3.4 dB margin
 RESUME_AT = 60  # a checkpoint step (checkpoint_every_steps = 30), between refines at 40 and 80
 
 
+def _two_sizes(num_alive, cap_max, grow_rate):
+    """A working-capacity rule for the tiny scene's 300 Gaussians (the real one never goes
+    below 4096 slots): 320 slots, then 400 from the first growth (step 40, 300 -> 315 alive),
+    so that a run pads its state once, before the checkpoint at step 60."""
+    needed = int((1.0 + grow_rate) * num_alive) + 1
+    return min(cap_max, 320 if needed <= 320 else 400)
+
+
 @pytest.fixture(scope="module")
 def fitted(tiny_scene, tmp_path_factory):
-    """One 150-step run on the tiny scene: (config, workdir, result, seconds)."""
+    """One 150-step run on the tiny scene, its state padded once: (config, workdir, result,
+    seconds)."""
     config = train_config(tiny_scene.root, FIT_STEPS)
     workdir = tmp_path_factory.mktemp("fit")
     start = time.perf_counter()
-    result = train.train_and_evaluate(config, str(workdir))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(train, "working_capacity", _two_sizes)
+        result = train.train_and_evaluate(config, str(workdir))
     return config, workdir, result, time.perf_counter() - start
 
 
@@ -125,7 +136,8 @@ def test_resume_matches_one_run(fitted, tiny_scene, tmp_path, monkeypatch):
     """Training stopped at step 60 (right after its checkpoint) and resumed to 150 ends with
     bitwise the same state (Gaussians, Adam moments, MCMC state, RNG key) and the same PLY as
     the 150-step run without a stop, although the resumed run's step is compiled with another
-    intersection buffer size.
+    intersection buffer size. Both runs padded their state from 320 to 400 slots at step 40:
+    the resumed one restores the 400 slots its checkpoint was saved with.
 
     The stop keeps max_steps = 150: a first run with max_steps = 60 would not match, because
     the means learning rate (and with it the MCMC noise) decays exponentially over max_steps
@@ -133,6 +145,7 @@ def test_resume_matches_one_run(fitted, tiny_scene, tmp_path, monkeypatch):
     """
     config, fit_dir, _, _ = fitted
     workdir = tmp_path / "resumed"
+    monkeypatch.setattr(train, "working_capacity", _two_sizes)
     with monkeypatch.context() as patch:
         _interrupt_after_checkpoint(patch, RESUME_AT)
         with pytest.raises(_Interrupted):
@@ -154,6 +167,7 @@ def test_resume_matches_one_run(fitted, tiny_scene, tmp_path, monkeypatch):
     assert result["steps"] == FIT_STEPS
     resumed, single = restore_final_state(config, workdir), restore_final_state(config, fit_dir)
     assert int(resumed.step) == int(single.step) == FIT_STEPS
+    assert resumed.alive.shape == single.alive.shape == (400,)
     a, b = _leaves(resumed), _leaves(single)
     assert a.keys() == b.keys()
     different = [k for k in a if not np.array_equal(a[k], b[k])]

@@ -156,6 +156,6 @@ def restore_final_state(config, workdir):
     )  # fmt: skip
     manager = checkpoint_manager(os.path.join(workdir, "checkpoints"), config)
     try:
-        return restore_or_none(manager, template)
+        return restore_or_none(manager, template, slots=True)
     finally:
         manager.close()

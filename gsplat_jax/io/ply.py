@@ -18,7 +18,7 @@ import uuid
 import jax.numpy as jnp
 import numpy as np
 
-from gsplat_jax.gaussians import Gaussians
+from gsplat_jax.gaussians import Gaussians, pad
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -28,9 +28,6 @@ _TYPES = {
 }  # fmt: skip
 _FORMATS = {"ascii": "<", "binary_little_endian": "<", "binary_big_endian": ">"}
 _REST_COUNTS = {0: 0, 9: 1, 24: 2, 45: 3}  # number of f_rest_* properties -> SH degree
-# Values given to padding slots (dead): identity rotation, tiny scale, ~zero opacity.
-_PAD_LOG_SCALE = float(np.log(1e-3))
-_PAD_OPACITY_LOGIT = float(np.log(1e-6) - np.log1p(-1e-6))
 
 
 class PlyError(ValueError):
@@ -239,23 +236,19 @@ def read_ply(path, capacity: int | None = None) -> Gaussians:
     n = v if capacity is None else capacity
     if n < v:
         raise PlyError(f"{os.fspath(path)}: {v} Gaussians do not fit capacity {n}")
-    pad = np.zeros((n - v, cols.shape[1]), np.float32)
-    pad[:, names.index("rot_0")] = 1.0
-    pad[:, names.index("opacity")] = _PAD_OPACITY_LOGIT
-    pad[:, [names.index(f"scale_{i}") for i in range(3)]] = _PAD_LOG_SCALE
-    cols = np.concatenate([cols, pad])
     k = num_rest // 3 + 1
-    rest = cols[:, 6 : 6 + num_rest].reshape(n, 3, k - 1).transpose(0, 2, 1)
+    rest = cols[:, 6 : 6 + num_rest].reshape(v, 3, k - 1).transpose(0, 2, 1)
     sh = np.concatenate([cols[:, None, 3:6], rest], axis=1)
     tail = cols[:, 6 + num_rest :]  # opacity, scale_0..2, rot_0..3
-    return Gaussians(
+    gaussians = Gaussians(
         means=jnp.asarray(cols[:, 0:3]),
         quats=jnp.asarray(tail[:, 4:8]),
         log_scales=jnp.asarray(tail[:, 1:4]),
         opacity_logits=jnp.asarray(tail[:, 0]),
         sh=jnp.asarray(sh),
-        alive=jnp.asarray(np.arange(n) < v),
+        alive=jnp.ones((v,), bool),
     )
+    return pad(gaussians, n)
 
 
 def write_points_ply(path, points: np.ndarray, colors: np.ndarray) -> None:

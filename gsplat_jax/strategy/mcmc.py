@@ -27,7 +27,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from gsplat_jax.gaussians import Gaussians
+from gsplat_jax.gaussians import Gaussians, map_slots
 from gsplat_jax.projection import covariances
 
 _OPACITY_EPS = float(jnp.finfo(jnp.float32).eps)
@@ -166,12 +166,10 @@ def reset_moments(moments, mask: jax.Array):
     n = mask.shape[0]
 
     def reset(leaf):
-        if not hasattr(leaf, "shape") or leaf.ndim == 0 or leaf.shape[0] != n:
-            return leaf
         m = mask.reshape((n,) + (1,) * (leaf.ndim - 1))
         return jnp.where(m, jnp.zeros_like(leaf), leaf)
 
-    return jax.tree_util.tree_map(reset, moments)
+    return map_slots(reset, moments, n)
 
 
 def _copy_with_eq9(g: Gaussians, moments, take, src, min_opacity, max_copies):
