@@ -1,15 +1,19 @@
 """Trains FreshNet (one model, or a sweep of members in one vmapped step) and tests it.
 
     python -m experiments.train_freshnet --config=configs/train_freshnet.py[:smoke] \
-        --workdir=DIR --config.dataset=PATH [--config.sweep_index=k]
+        --workdir=DIR --config.dataset=PATH [--config.sweep_index=k] [--distributed]
 
-Resumes from DIR/checkpoints; writes DIR/metrics.jsonl and DIR/eval/test_metrics.json.
+Resumes from DIR/checkpoints; writes DIR/metrics.jsonl and DIR/eval/test_metrics.json. Data
+parallel over every device; with --distributed, over every device of every process of a
+multi-host run (one such process per host, the same command and a shared DIR;
+experiments/distributed.py).
 """
 
 import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from experiments import distributed
 from freshnet_jax.train import train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "training config", lock_config=True)
@@ -20,6 +24,7 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    distributed.initialize()
     logging.info("devices: %s", jax.devices())
     logging.info("config:\n%s", _CONFIG.value)
     result = train_and_evaluate(_CONFIG.value, _WORKDIR.value)

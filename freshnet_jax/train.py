@@ -3,8 +3,11 @@
 Several models (sweep members, `train_state.sweep_members`) train together in one jitted step,
 vmapped over a leading model axis: every member sees the same batch but keeps the labels up to
 its own training occlusion limit, and has its own seed. The batch is sharded over the 'data'
-axis of a mesh of all local devices (parameters replicated), so the same code runs data
-parallel on any number of devices. optax Adam/AdamW with clipping and warmup + cosine; orbax
+axis of a mesh of all devices (parameters replicated), so the same code runs data parallel on
+any number of devices, and on several hosts once `jax.distributed.initialize()` has run
+(`experiments/distributed.py`): every process then loads the same global batch (the loader is
+deterministic) and places its own devices' rows; process 0 alone writes metrics and results,
+orbax coordinates the checkpoints. optax Adam/AdamW with clipping and warmup + cosine; orbax
 checkpoints resume automatically from the workdir; the validation split is evaluated every
 config.eval_every_steps and each member keeps its best variables by validation neutral F1.
 At the end the best variables of each member are evaluated on the test split at
@@ -30,6 +33,7 @@ import ml_collections
 import numpy as np
 import optax
 from absl import logging
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from freshnet_jax import data, losses, metrics, postprocess
@@ -47,8 +51,26 @@ from orchard.dataset import Dataset, read_dataset
 
 
 def data_mesh() -> Mesh:
-    """A 1-D mesh with axis 'data' over all local devices."""
-    return Mesh(np.asarray(jax.local_devices()), ("data",))
+    """A 1-D mesh with axis 'data' over all devices (of every process)."""
+    return Mesh(np.asarray(jax.devices()), ("data",))
+
+
+def _is_writer() -> bool:
+    """Whether this process writes files (process 0 of a multi-host run; always otherwise)."""
+    return jax.process_index() == 0
+
+
+def _place(tree, sharding):
+    """Global arrays from the host values `tree` (the same on every process), each process
+    filling the shards of its own devices."""
+
+    def one(x):
+        if jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(one(jax.random.key_data(x)))
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree.map(one, tree)
 
 
 def _check_batch_size(batch_size: int, mesh: Mesh, name: str) -> None:
@@ -62,12 +84,11 @@ def _check_batch_size(batch_size: int, mesh: Mesh, name: str) -> None:
 
 def _shard_batch(batch, mesh: Mesh):
     """Places a numpy `Batch` on the mesh, split along its leading (sample) axis."""
-    sharding = NamedSharding(mesh, PartitionSpec("data"))
-    return jax.device_put(batch, sharding)
+    return _place(batch, NamedSharding(mesh, PartitionSpec("data")))
 
 
 def _replicate(tree, mesh: Mesh):
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+    return _place(tree, NamedSharding(mesh, PartitionSpec()))
 
 
 def _epoch_seed(seed: int, epoch: int) -> int:
@@ -171,7 +192,8 @@ def predict_members(
         if n < bs:  # pad the last batch (repeating its last sample) so nothing recompiles
             pad = bs - n
             batch = jax.tree.map(lambda x, pad=pad: np.concatenate([x] + [x[-1:]] * pad), batch)
-        det = jax.device_get(forward(variables, _shard_batch(batch, mesh)))
+        det = forward(variables, _shard_batch(batch, mesh))
+        det = multihost_utils.process_allgather(det, tiled=True)  # the global batch, as numpy
         for i in range(n):
             labels = dataset.labels(samples[start + i])
             for m in range(num):
@@ -282,6 +304,19 @@ def evaluate_members(forward, state, config, dataset, split, members, axes, mesh
     return results
 
 
+def _write_test_metrics(folder: str, members: list[dict]) -> None:
+    """folder/test_metrics.json (one member: its dict; several: the list, and each in
+    folder/member_k/test_metrics.json)."""
+    os.makedirs(folder, exist_ok=True)
+    if len(members) > 1:
+        for k, r in enumerate(members):
+            os.makedirs(os.path.join(folder, f"member_{k}"), exist_ok=True)
+            write_json_atomic(os.path.join(folder, f"member_{k}", "test_metrics.json"), r)
+    write_json_atomic(
+        os.path.join(folder, "test_metrics.json"), members[0] if len(members) == 1 else members
+    )
+
+
 def train_and_evaluate(
     config: ml_collections.ConfigDict, workdir: str, stop_at_step: int | None = None
 ) -> dict:
@@ -327,11 +362,11 @@ def train_and_evaluate(
     train_step = make_train_step(model, optimizer, schedule, config, mesh)
     forward = make_forward(model, config)
 
-    writer = MetricsWriter(os.path.join(workdir, "metrics.jsonl"))
+    writer = MetricsWriter(os.path.join(workdir, "metrics.jsonl"), enabled=_is_writer())
     writer.truncate_after(int(state.step))
     last = config.max_steps if stop_at_step is None else min(stop_at_step, config.max_steps)
     step = int(state.step)
-    bar, meter, shown = ProgressBar(last, start=step), _Throughput(bs), {}
+    bar, meter, shown = ProgressBar(last, start=step, enabled=_is_writer()), _Throughput(bs), {}
     batch_iter = train_batches(dataset, config, step)
     t_run, in_flight = time.perf_counter(), None
     while step < last:
@@ -381,19 +416,13 @@ def train_and_evaluate(
         return result
 
     tests = evaluate_members(forward, state, config, dataset, "test", members, axes, mesh, True)
-    os.makedirs(os.path.join(workdir, "eval"), exist_ok=True)
     for k, (member, r) in enumerate(zip(members, tests, strict=True)):
         r = to_jsonable(dict(r, **member, test_occlusion_limit=config.test_occlusion_limit,
                         best_step=int(state.best_step[k]),
                         val_neutral_f1=float(state.best_metric[k])))  # fmt: skip
         result["members"].append(r)
-        if num > 1:
-            os.makedirs(os.path.join(workdir, "eval", f"member_{k}"), exist_ok=True)
-            write_json_atomic(os.path.join(workdir, "eval", f"member_{k}", "test_metrics.json"), r)
-    write_json_atomic(
-        os.path.join(workdir, "eval", "test_metrics.json"),
-        result["members"][0] if num == 1 else result["members"],
-    )
+    if _is_writer():
+        _write_test_metrics(os.path.join(workdir, "eval"), result["members"])
     if num == 1:
         result.update(result["members"][0])
     return result

@@ -12,10 +12,11 @@ import numpy as np
 
 
 class ProgressBar:
-    """`[#####.....] 120/1000 key=value ... s/step` on stderr, redrawn at most 4x a second."""
+    """`[#####.....] 120/1000 key=value ... s/step` on stderr, redrawn at most 4x a second;
+    silent when not `enabled` (the other processes of a multi-host run)."""
 
-    def __init__(self, total: int, start: int = 0, width: int = 30, stream=None):
-        self.total, self.step, self.width = total, start, width
+    def __init__(self, total: int, start: int = 0, width: int = 30, stream=None, enabled=True):
+        self.total, self.step, self.width, self.enabled = total, start, width, enabled
         self.stream = sys.stderr if stream is None else stream
         self._t0, self._s0, self._last = time.perf_counter(), start, 0.0
 
@@ -26,7 +27,7 @@ class ProgressBar:
     def update(self, step: int, **values) -> None:
         self.step = step
         now = time.perf_counter()
-        if now - self._last < 0.25 and step < self.total:
+        if not self.enabled or (now - self._last < 0.25 and step < self.total):
             return
         self._last = now
         filled = int(self.width * step / max(self.total, 1))
@@ -37,6 +38,8 @@ class ProgressBar:
         self.stream.flush()
 
     def close(self) -> None:
+        if not self.enabled:
+            return
         self.stream.write("\n")
         self.stream.flush()
 
@@ -48,15 +51,17 @@ def _fmt(v) -> str:
 
 
 class MetricsWriter:
-    """Appends one JSON object per line to `path` (flushed each time, so a crash keeps it)."""
+    """Appends one JSON object per line to `path` (flushed each time, so a crash keeps it);
+    writes nothing when not `enabled` (the other processes of a multi-host run)."""
 
-    def __init__(self, path: str):
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        self.path = path
+    def __init__(self, path: str, enabled: bool = True):
+        if enabled:
+            os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        self.path, self.enabled = path, enabled
 
     def truncate_after(self, step: int) -> None:
         """Drops rows past `step` (written by a run that died before its next checkpoint)."""
-        if not os.path.exists(self.path):
+        if not self.enabled or not os.path.exists(self.path):
             return
         with open(self.path) as f:
             rows = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
@@ -66,6 +71,8 @@ class MetricsWriter:
         os.replace(tmp, self.path)
 
     def write(self, step: int, **metrics) -> None:
+        if not self.enabled:
+            return
         row = {"step": int(step), **{k: _jsonable(v) for k, v in metrics.items()}}
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")

@@ -304,3 +304,46 @@ def test_two_devices_equal_one(smoke_run, sphere_dataset, compilation_cache, tmp
     diff = np.concatenate([np.abs(two[k] - one[k]).ravel() for k in one])
     assert diff.mean() < 1e-6, diff.mean()
     np.testing.assert_allclose(_losses(str(tmp_path)), _losses(workdir), rtol=1e-4)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_equal_one(smoke_run, sphere_dataset, compilation_cache, tmp_path):
+    """A multi-host run, two processes of one CPU device each joined by the binary's
+    --distributed (gloo collectives), trains the model one process trains; only process 0
+    writes the metrics and the test results."""
+    workdir, _ = smoke_run
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=compilation_cache)
+    env.pop("XLA_FLAGS", None)
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    port = _free_port()
+    out = tmp_path / "run"
+    command = [
+        sys.executable, "-m", "experiments.train_freshnet",
+        "--config=configs/train_freshnet.py:smoke", f"--config.dataset={sphere_dataset}",
+        f"--workdir={out}", "--distributed", f"--coordinator_address=localhost:{port}",
+        "--num_processes=2",
+    ]  # fmt: skip
+    pipe = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run = [f"--process_id={k}" for k in range(2)]
+    procs = [subprocess.Popen(command + [k], env=env, cwd=root, **pipe) for k in run]
+    logs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], logs[0][-3000:] + logs[1][-3000:]
+    assert "process 1 of 2, 1 local / 2 global devices" in logs[1]
+    two, one = _params(str(out)), _params(workdir)
+    _assert_close(two, one, atol=3e-4, rtol=0)  # as two devices of one process
+    np.testing.assert_allclose(_losses(str(out)), _losses(workdir), rtol=1e-4)
+    with open(out / "metrics.jsonl") as f:
+        steps = [json.loads(line)["step"] for line in f]
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        assert steps == [json.loads(line)["step"] for line in f]  # written once, not twice
+    written = json.load(open(out / "eval" / "test_metrics.json"))
+    assert set(REQUIRED) <= set(written)
