@@ -4,8 +4,11 @@
 
 Trains with configs/train_splat.py on ../shared/data/bust, stopping at each checkpoint of
 `--steps` (each stage resumes the previous one from its checkpoint), and prints held-out PSNR
-and SSIM, seconds per step, Gaussians alive, the wall time so far and the process's peak RSS.
-Runs on whatever device JAX picks; use `--downscale 1` on a GPU for full resolution.
+and SSIM, seconds per step, Gaussians alive, the wall time so far and the process's peak RSS;
+then, on the final state, the time of a whole training step beside that of the renderer's
+forward+backward alone (median of 10), which says how much of a step the rest (SSIM, Adam,
+MCMC) takes. Runs on whatever device JAX picks; use `--downscale 1` on a GPU for full
+resolution.
 """
 
 from __future__ import annotations
@@ -16,12 +19,60 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
+import numpy as np
 from absl import logging
 
 from configs import train_splat
-from gsplat_jax.train import train_and_evaluate
+from gsplat_jax import train
+from gsplat_jax.io import scene_extent
+from gsplat_jax.train_state import capacity_of, checkpoint_manager
 
 BUST = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bust"
+
+
+def _median_seconds(fn, repeats: int = 10) -> float:
+    jax.block_until_ready(fn(0))  # compiles
+    times = []
+    for k in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(k))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def step_breakdown(config, workdir: Path) -> str:
+    """A whole training step against the render's forward+backward, on the latest state."""
+    scene = train.load_scene(config)
+    extent = scene_extent(scene)
+    manager = checkpoint_manager(str(workdir / "checkpoints"), config)
+    state = train.latest_state(manager, config, scene, extent)
+    manager.close()
+    photos = train.padded_photos(scene, scene.train_indices)
+    width, height = photos.size
+    capacity = train.initial_capacity(state, photos, config)
+    step = train.make_train_step(config, extent, *train.optimizers(config, extent), width,
+                                 height, capacity)  # fmt: skip
+
+    def view(k):
+        i = k % len(photos.Ks)
+        return photos.images[i], photos.masks[i], photos.Ks[i], photos.cam_from_world[i], i
+
+    @jax.jit
+    def render_grads(params, image, K, viewmat):
+        def l1(p):
+            rgb, _ = train.render_train(p, state.alive, K, viewmat, state.step, config, width,
+                                        height, capacity)  # fmt: skip
+            return jnp.mean(jnp.abs(rgb - image.astype(jnp.float32) / 255.0))
+
+        return jax.grad(l1)(params)
+
+    whole = _median_seconds(lambda k: step(state, *view(k)))
+    render = _median_seconds(lambda k: render_grads(state.params, *view(k)[0:1], *view(k)[2:4]))
+    return (f"step {int(state.step)}, {int(jnp.sum(state.alive))} Gaussians in "
+            f"{capacity_of(state)} slots: whole step {whole:.3f} s, render forward+backward "
+            f"{render:.3f} s (the rest {1 - render / whole:.0%} of a step)")  # fmt: skip
 
 
 def main():
@@ -47,12 +98,13 @@ def main():
     print(" ".join(f"{h:>8}" for h in header))
     start = time.perf_counter()
     for stop in stages:
-        result = train_and_evaluate(config, str(workdir), stop_at_step=stop)
+        result = train.train_and_evaluate(config, str(workdir), stop_at_step=stop)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         row = (f"{stop}", f"{result['psnr']:.2f}", f"{result['ssim']:.4f}",
                f"{result['seconds_per_step'] or float('nan'):.3f}", f"{result['num_gaussians']}",
                f"{time.perf_counter() - start:.0f}", f"{rss:.2f}")  # fmt: skip
         print(" ".join(f"{v:>8}" for v in row), flush=True)
+    print(step_breakdown(config, workdir))
 
 
 if __name__ == "__main__":

@@ -225,6 +225,27 @@ def make_train_step(config, extent, optimizer, pose_optimizer, width, height, ca
     return train_step
 
 
+def optimizers(config, extent: float):
+    """(Gaussians' optimiser, pose corrections' optimiser)."""
+    gaussians = optim.make_optimizer(learning_rates(config), extent, config.max_steps)
+    return gaussians, optax.adam(config.pose_lr)
+
+
+def latest_state(manager, config, scene: SceneData, extent: float) -> TrainState:
+    """The state of the latest checkpoint of `manager`, or the initial state (step 0)."""
+    key, k_init = jax.random.split(jax.random.key(config.seed))
+    optimizer, pose_optimizer = optimizers(config, extent)
+    params, alive = optim.split(init_gaussians(config, scene, extent, k_init))
+    corrections = pose_refine.init_corrections(len(scene.train_indices))
+    state = TrainState(
+        params=params, alive=alive, opt_state=optimizer.init(params), corrections=corrections,
+        pose_opt_state=pose_optimizer.init(corrections), mcmc_state=mcmc.init_state(), key=key,
+        step=jnp.int32(0),
+    )  # fmt: skip
+    restored = restore_or_none(manager, state, slots=True)
+    return state if restored is None else restored
+
+
 def train_and_evaluate(
     config: ml_collections.ConfigDict, workdir: str, stop_at_step: int | None = None
 ) -> dict:
@@ -243,21 +264,10 @@ def train_and_evaluate(
                  scene.source, len(scene.train_indices), len(scene.test_indices), width, height,
                  extent, scene.points.shape[0])  # fmt: skip
 
-    key = jax.random.key(config.seed)
-    key, k_init = jax.random.split(key)
-    optimizer = optim.make_optimizer(learning_rates(config), extent, config.max_steps)
-    pose_optimizer = optax.adam(config.pose_lr)
-    params, alive = optim.split(init_gaussians(config, scene, extent, k_init))
-    corrections = pose_refine.init_corrections(len(scene.train_indices))
-    state = TrainState(
-        params=params, alive=alive, opt_state=optimizer.init(params), corrections=corrections,
-        pose_opt_state=pose_optimizer.init(corrections), mcmc_state=mcmc.init_state(), key=key,
-        step=jnp.int32(0),
-    )  # fmt: skip
+    optimizer, pose_optimizer = optimizers(config, extent)
     manager = checkpoint_manager(os.path.join(workdir, "checkpoints"), config)
-    restored = restore_or_none(manager, state, slots=True)
-    if restored is not None:
-        state = restored
+    state = latest_state(manager, config, scene, extent)
+    if int(state.step):
         logging.info("resumed from step %d", int(state.step))
 
     capacity = initial_capacity(state, photos, config)

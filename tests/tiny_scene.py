@@ -131,31 +131,17 @@ def train_config(data, max_steps: int = 150, **overrides):
 
 
 def restore_final_state(config, workdir):
-    """The latest checkpoint of a training run in `workdir` (a `TrainState`), restored with
-    `train_state.restore_or_none` on a template built as the trainer builds its state."""
+    """The latest checkpoint of a training run in `workdir` (a `TrainState`), restored as the
+    trainer restores it (`train.latest_state`)."""
     import os
 
-    import jax
-    import optax
-
-    from gsplat_jax import optim, pose_refine, train
+    from gsplat_jax import train
     from gsplat_jax.io import scene_extent
-    from gsplat_jax.strategy import mcmc
-    from gsplat_jax.train_state import TrainState, checkpoint_manager, restore_or_none
+    from gsplat_jax.train_state import checkpoint_manager
 
     scene = train.load_scene(config)
-    extent = scene_extent(scene)
-    optimizer = optim.make_optimizer(train.learning_rates(config), extent, config.max_steps)
-    key = jax.random.key(config.seed)
-    params, alive = optim.split(train.init_gaussians(config, scene, extent, key))
-    corrections = pose_refine.init_corrections(len(scene.train_indices))
-    template = TrainState(
-        params=params, alive=alive, opt_state=optimizer.init(params), corrections=corrections,
-        pose_opt_state=optax.adam(config.pose_lr).init(corrections),
-        mcmc_state=mcmc.init_state(), key=key, step=jnp.int32(0),
-    )  # fmt: skip
     manager = checkpoint_manager(os.path.join(workdir, "checkpoints"), config)
     try:
-        return restore_or_none(manager, template, slots=True)
+        return train.latest_state(manager, config, scene, scene_extent(scene))
     finally:
         manager.close()
