@@ -3,9 +3,10 @@ r"""Labelling speed and occlusion accuracy of the annotation pipeline (orchard.b
   python -m benchmarks.labels --orchard=ORCHARD_DIR --splat=SPLAT_PLY [--photos=20] [--views=20]
   python -m benchmarks.labels --orchard=ORCHARD_DIR --mesh-splat   # the near-perfect splat
 
-Prints labels per second with each occlusion method on the orchard's photos, orbit views
-rendered (RGB + expected depth + labels) per second, and the occlusion report of both methods
-against the orchard's exact truth (visibility.jsonl): mae, bias (percentage points) and the
+Prints labels per second with each occlusion method on the orchard's photos ('paper', 'ours'
+with the depth test, 'ours/share' with the weight-share test), orbit views rendered (RGB +
+expected depth + labels) per second, and the occlusion report of each against the orchard's
+exact truth (visibility.jsonl): mae, bias (percentage points) and the
 mean estimate on truly unoccluded fruits. The annotations are simulated on the splat's dense
 point cloud, as the dataset build does. With --mesh-splat the splat is built from the orchard's
 meshes (orchard.mesh_splat), which isolates the labelling from the reconstruction's errors.
@@ -74,9 +75,11 @@ def main() -> None:
     names = [pathlib.Path(scene.names[i]).name for i in idx]
 
     results = {}
-    for method in occlusion.METHODS:
+    variants = [(m, "depth") for m in occlusion.METHODS] + [("ours", "share")]
+    for method, visibility in variants:
         cfg = ml_collections.ConfigDict(config.labels.to_dict())
-        cfg.method = method
+        cfg.method, cfg.visibility = method, visibility
+        variant = method if visibility == "depth" else f"{method}/{visibility}"
         labels.image_labels(
             fruits, cams[0], occlusion.scene_depth(splat, cams[0], cfg, fruits.owner), cfg
         )  # warm-up
@@ -91,8 +94,8 @@ def main() -> None:
                     tru.append(truth[(name, fid)])
         seconds = time.perf_counter() - t0
         report = occlusion.occlusion_report(np.asarray(est), np.asarray(tru))
-        results[method] = report
-        print(f"{method:5s}: {count} labels on {len(cams)} photos in {seconds:.1f} s "
+        results[variant] = report
+        print(f"{variant:10s}: {count} labels on {len(cams)} photos in {seconds:.1f} s "
               f"({count / seconds:.1f} labels/s, {seconds / len(cams):.2f} s/photo); "
               f"mae {report['mae']:.2f}, bias {report['bias']:+.2f}, mean on unoccluded "
               f"{report['mean_on_unoccluded']:.2f}% (n={report['n_labels']}, "
