@@ -1,6 +1,7 @@
 """Training quality and speed on the shared bust photos (23 real images, every 8th held out).
 
-    python -m benchmarks.train_bust [--downscale 4] [--steps 1000,3000,7000] [--workdir DIR]
+    python -m benchmarks.train_bust [--downscale 4] [--steps 1000,3000,7000] [--workdir DIR] \
+        [--init sfm|random|sfm+random --init-num-points N]
 
 Trains with configs/train_splat.py on ../shared/data/bust, stopping at each checkpoint of
 `--steps` (each stage resumes the previous one from its checkpoint), and prints held-out PSNR
@@ -80,6 +81,8 @@ def main():
     parser.add_argument("--downscale", type=int, default=4)
     parser.add_argument("--steps", default="1000,3000,7000")
     parser.add_argument("--cap-max", type=int, default=300_000)
+    parser.add_argument("--init", default="sfm", help="sfm | random | sfm+random")
+    parser.add_argument("--init-num-points", type=int, default=20_000, help="random ones")
     parser.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
     args = parser.parse_args()
     if not BUST.exists():
@@ -92,8 +95,10 @@ def main():
     config.data = str(BUST)
     config.downscale = args.downscale
     config.cap_max = args.cap_max
+    config.init, config.init_num_points = args.init, args.init_num_points
     config.max_steps = stages[-1]  # the learning-rate schedule spans the whole run
-    print(f"bust at 1/{args.downscale}, cap_max {args.cap_max}, workdir {workdir}")
+    print(f"bust at 1/{args.downscale}, cap_max {args.cap_max}, init {args.init}, "
+          f"workdir {workdir}")  # fmt: skip
     header = ("steps", "psnr", "ssim", "s/step", "alive", "wall s", "RSS GiB")
     print(" ".join(f"{h:>8}" for h in header))
     start = time.perf_counter()

@@ -36,7 +36,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.cap_max = 1_000_000
     c.sh_degree = 3
     c.sh_degree_interval_steps = 1000
-    c.init = "sfm"  # or "random"
+    c.init = "sfm"  # "random" (init_num_points in the camera bounds) or "sfm+random" (both)
     c.init_num_points = 100_000  # for init="random"
     c.init_opacity = 0.5
     c.init_scale = 1.0

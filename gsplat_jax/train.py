@@ -107,19 +107,28 @@ def padded_photos(scene: SceneData, indices) -> Photos:
     return Photos(images, masks, scene.Ks[idx], scene.cam_from_world[idx])
 
 
+INIT_MODES = ("sfm", "random", "sfm+random")
+
+
 def init_gaussians(config, scene: SceneData, extent: float, key) -> Gaussians:
-    """Gaussians on the SfM points ('sfm') or uniform in the camera bounds ('random'), in a
+    """Gaussians on the SfM points ('sfm'; 'random' when the model has none), uniform in the
+    camera bounds ('random', config.init_num_points of them), or both ('sfm+random': random
+    ones give regions with few SfM points, such as a background, material to move), in a
     pytree of the working capacity for that many (`train_state.working_capacity`)."""
-    if config.init == "sfm" and scene.points.shape[0] > 0:
-        points, colors = scene.points, scene.colors
-    elif config.init in ("sfm", "random"):
+    if config.init not in INIT_MODES:
+        raise ValueError(f"config.init must be one of {INIT_MODES}, got {config.init!r}")
+    points, colors = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
+    if config.init != "random" and scene.points.shape[0] > 0:
+        points, colors = scene.points, np.asarray(scene.colors)
+        if np.issubdtype(colors.dtype, np.integer):
+            colors = colors.astype(np.float32) / 255.0
+    if config.init != "sfm" or points.shape[0] == 0:
         centres = camera_center(scene.cam_from_world)
         rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel()[-1])
         mid = centres.mean(axis=0)
-        points = mid + rng.uniform(-1.0, 1.0, (config.init_num_points, 3)) * extent
-        colors = rng.uniform(0.0, 1.0, (config.init_num_points, 3))
-    else:
-        raise ValueError(f"config.init must be 'sfm' or 'random', got {config.init!r}")
+        extra = mid + rng.uniform(-1.0, 1.0, (config.init_num_points, 3)) * extent
+        points = np.concatenate([points, extra.astype(np.float32)])
+        colors = np.concatenate([colors, rng.uniform(0.0, 1.0, (config.init_num_points, 3))])
     if points.shape[0] > config.cap_max:
         pick = np.random.default_rng(config.seed).choice(points.shape[0], config.cap_max, False)
         points, colors = points[pick], colors[pick]

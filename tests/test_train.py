@@ -301,3 +301,25 @@ def test_binary_refuses_extra_arguments(tiny_scene, tmp_path):
     assert proc.returncode != 0
     assert "unexpected arguments" in proc.stderr and "surplus" in proc.stderr
     assert not workdir.exists()
+
+
+def test_init_modes(tiny_scene):
+    """'sfm' puts one Gaussian on each SfM point, 'random' init_num_points in the camera
+    bounds, 'sfm+random' both (the SfM ones first, with their colours)."""
+    import jax
+
+    from gsplat_jax.gaussians import Gaussians
+    from gsplat_jax.io import scene_extent
+
+    counts = {}
+    for mode in train.INIT_MODES:
+        config = train_config(tiny_scene.root, init=mode, init_num_points=50)
+        scene = train.load_scene(config)
+        g: Gaussians = train.init_gaussians(config, scene, scene_extent(scene), jax.random.key(0))
+        counts[mode] = int(g.num_alive)
+        if mode != "random":
+            np.testing.assert_allclose(np.asarray(g.means[:300]), scene.points, atol=1e-6)
+    assert counts == {"sfm": 300, "random": 50, "sfm+random": 350}
+    with pytest.raises(ValueError, match="config.init must be one of"):
+        config = train_config(tiny_scene.root, init="mesh")
+        train.init_gaussians(config, train.load_scene(config), 1.0, jax.random.key(0))
