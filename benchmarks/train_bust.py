@@ -61,7 +61,9 @@ def step_breakdown(config, workdir: Path) -> str:
         return photos.images[i], photos.masks[i], photos.Ks[i], photos.cam_from_world[i], i
 
     @jax.jit
-    def render_grads(params, image, K, viewmat):
+    def render_grads(params, image, mask, K, viewmat, cam):
+        del mask, cam  # the step's other inputs: the render needs only the camera
+
         def l1(p):
             rgb, _ = train.render_train(p, state.alive, K, viewmat, state.step, config, width,
                                         height, capacity)  # fmt: skip
@@ -70,7 +72,7 @@ def step_breakdown(config, workdir: Path) -> str:
         return jax.grad(l1)(params)
 
     whole = _median_seconds(lambda k: step(state, *view(k)))
-    render = _median_seconds(lambda k: render_grads(state.params, *view(k)[0:1], *view(k)[2:4]))
+    render = _median_seconds(lambda k: render_grads(state.params, *view(k)))
     return (f"step {int(state.step)}, {int(jnp.sum(state.alive))} Gaussians in "
             f"{capacity_of(state)} slots: whole step {whole:.3f} s, render forward+backward "
             f"{render:.3f} s (the rest {1 - render / whole:.0%} of a step)")  # fmt: skip
