@@ -9,6 +9,11 @@ Gaussian that would take its transmittance to 1e-4 or below. Tiles are sorted by
 and walked `tiles_per_step` at a time, one list entry per tile per step (vectorised over the
 group's pixels); a group stops when its lists are exhausted or all its pixels are done.
 
+Median features (`median_channel`): that channel of the output is not the weighted sum but the
+feature of the Gaussian at which the pixel's transmittance first falls to 0.5 or below (0 where
+it never does): with the depth as feature, the median depth. It is piecewise constant in the
+Gaussians' parameters and gets no gradient (its cotangent is dropped).
+
 Backward: the same walk front to back recomputes each pixel's transmittance and, from the
 saved final colours, the colour still to come behind each Gaussian (gsplat's recurrence
 written front to back), so memory stays O(pixels + Gaussians), never O(pixels x Gaussians).
@@ -29,6 +34,7 @@ T_MIN = 1e-4  # a pixel stops before its transmittance would reach this
 PIXELS_PER_STEP = 16384  # pixels composited together per loop step (measured on CPU)
 WALKS = 2  # independent walks over the tile groups: XLA:CPU runs them on separate cores
 ALPHA_MAX = 0.999
+MEDIAN_T = 0.5  # the median feature is taken where the transmittance falls to this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +49,7 @@ class _Tiling:
     tiles_per_step: int
     unroll: int
     unroll_backward: int
+    median_channel: int  # feature replaced by its value at the median crossing; -1 = none
 
     @property
     def num_tiles(self) -> int:
@@ -142,18 +149,26 @@ def _forward_group(tiles, params, feats, bins: TileBins, tiling: _Tiling):
     start, end = _tile_range(bins, tiles)
     sink = params.shape[0] - 1
 
+    c = tiling.median_channel
+
     def body(carry):
-        k, T, done, acc = carry
+        k, T, done, acc, med = carry
         for u in range(tiling.unroll):
             gid, in_tile = _step_ids(bins, start, end, k + u, sink)
             terms, new_T = _alpha(params[gid], in_tile, px, py, T, done)
             w = jnp.where(terms["incl"], terms["a"] * T, 0.0)
-            acc = acc + w[..., None] * feats[gid][:, None, :]
+            f = feats[gid]
+            acc = acc + w[..., None] * f[:, None, :]
+            if c >= 0:
+                crossed = terms["incl"] & (T > MEDIAN_T) & (new_T <= MEDIAN_T)
+                med = jnp.where(crossed, f[:, None, c], med)
             T, done = new_T, done | terms["stop"]
-        return k + tiling.unroll, T, done, acc
+        return k + tiling.unroll, T, done, acc, med
 
-    init = (jnp.int32(0), jnp.ones(px.shape), ~inside, jnp.zeros(px.shape + feats.shape[1:]))
-    return jax.lax.while_loop(_loop_cond(start, end), body, init)[3]
+    zeros = jnp.zeros(px.shape)
+    init = (jnp.int32(0), jnp.ones(px.shape), ~inside, jnp.zeros(px.shape + feats.shape[1:]), zeros)
+    _, _, _, acc, med = jax.lax.while_loop(_loop_cond(start, end), body, init)
+    return acc if c < 0 else acc.at[..., c].set(med)
 
 
 def _backward_group(tiles, params, feats, bins, tiling, g, out, grads):
@@ -248,6 +263,8 @@ def _composite_fwd(params, feats, bins, tiling):
 
 def _composite_bwd(tiling, residuals, g):
     params, feats, bins, out = residuals
+    if tiling.median_channel >= 0:  # piecewise constant: no gradient
+        g = g.at[..., tiling.median_channel].set(0.0)
     groups = _tile_groups(bins, tiling)
     g_tiles, out_tiles = _to_tiles(g, tiling), _to_tiles(out, tiling)
     grads = jnp.zeros((params.shape[0], params.shape[1] + feats.shape[1]), params.dtype)
@@ -282,6 +299,7 @@ def composite(
     tiles_per_step: int | None = None,
     unroll: int = 16,
     unroll_backward: int = 8,
+    median_channel: int | None = None,
 ) -> jax.Array:
     """Alpha-composites features of depth-sorted 2D Gaussians: sum_i w_i f_i per pixel.
 
@@ -295,6 +313,8 @@ def composite(
       tiles_per_step: tiles walked together (vectorised) per step; None = 16384 pixels.
       unroll, unroll_backward: list entries composited per loop iteration in the forward and
         backward passes (the defaults are the fastest measured on CPU).
+      median_channel: a feature index whose output is the median feature instead of the
+        weighted sum (see the module docstring; not differentiable), or None.
 
     Returns:
       [height, width, D] composited features (no background).
@@ -302,8 +322,13 @@ def composite(
     tiles_x, tiles_y = tile_grid(width, height, tile_size)
     if tiles_per_step is None:
         tiles_per_step = max(1, PIXELS_PER_STEP // (tile_size * tile_size))
+    c = -1 if median_channel is None else int(median_channel)
+    if not -1 <= c < features.shape[1]:
+        raise ValueError(
+            f"median_channel {median_channel} outside the {features.shape[1]} features"
+        )
     tiling = _Tiling(
-        tile_size, tiles_x, tiles_y, width, height, tiles_per_step, unroll, unroll_backward
+        tile_size, tiles_x, tiles_y, width, height, tiles_per_step, unroll, unroll_backward, c
     )
     cutoff = 0.5 * jax.lax.stop_gradient(extents) ** 2
     params = jnp.concatenate([means2d, conics, opacities[:, None], cutoff[:, None]], axis=1).astype(

@@ -19,7 +19,7 @@ from gsplat_jax import binning, projection, rasterize, sh
 from gsplat_jax.camera import Camera, camera_center
 from gsplat_jax.gaussians import Gaussians
 
-RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
+RENDER_MODES = ("RGB", "D", "ED", "MD", "RGB+D", "RGB+ED", "RGB+MD")
 RASTERIZE_MODES = ("classic", "antialiased")
 _STATIC = (
     "width", "height", "sh_degree", "near_plane", "far_plane", "eps2d", "render_mode",
@@ -67,8 +67,10 @@ def _prepare(
         "RGB": [rgb],
         "D": [depth],
         "ED": [depth],
+        "MD": [depth],
         "RGB+D": [rgb, depth],
         "RGB+ED": [rgb, depth],
+        "RGB+MD": [rgb, depth],
     }
     feats = jnp.concatenate(parts[render_mode] + [jnp.ones_like(depth)], axis=1)
     n_color = rgb.shape[1] if render_mode.startswith("RGB") else 0
@@ -95,6 +97,7 @@ def _composite(
     out = rasterize.composite(
         means2d, proj.conics, opac, proj.extents, feats, bins, width=width, height=height,
         tile_size=tile_size, tiles_per_step=tiles_per_step,
+        median_channel=feats.shape[1] - 2 if render_mode.endswith("MD") else None,
     )  # fmt: skip
     alpha = out[..., -1:]
     render = out[..., :-1] + (1.0 - alpha) * bg
@@ -144,7 +147,9 @@ def rasterization(
       width, height: image size in pixels.
       sh_degree: None for plain features, else 0..3.
       near_plane, far_plane, eps2d: as in `projection.project`.
-      render_mode: "RGB", "D" (sum w z), "ED" (D / alpha), "RGB+D", "RGB+ED".
+      render_mode: "RGB", "D" (sum w z), "ED" (D / alpha), "MD" (median depth: the depth of
+        the Gaussian at which the transmittance falls to 0.5, 0 where alpha stays below 0.5;
+        not differentiable), "RGB+D", "RGB+ED", "RGB+MD".
       rasterize_mode: "classic" or "antialiased" (opacity compensation for eps2d).
       backgrounds: optional [D] colour added as (1 - alpha) * bg (colour channels only).
       tile_size: tile edge in pixels.

@@ -44,7 +44,8 @@ def composite_dense(means2d, conics, opacities, extents, valid, depths, features
     Returns:
       features [H, W, D], alpha [H, W, 1] (= sum of weights), and a dict of diagnostics:
       stopped [H, W] bool (the pixel hit the 1e-4 stop), count [H, W] Gaussians composited,
-      final_T [H, W].
+      final_T [H, W], median [H, W] the depth of the Gaussian at which T fell to 0.5 or below
+      (0 where it never did).
     """
     px, py = pixel_centres(width, height)
     order = jnp.argsort(jax.lax.stop_gradient(depths), stable=True)
@@ -60,11 +61,12 @@ def composite_dense(means2d, conics, opacities, extents, valid, depths, features
         0.5 * jax.lax.stop_gradient(extents)[order] ** 2,
         valid[order],
         safe(features, 0.0)[order],
+        jax.lax.stop_gradient(depths)[order],
     )
 
     def step(carry, x):
-        T, done, acc, wsum, count = carry
-        m, (ca, cb, cc), o, cutoff, ok, f = x[0], x[1], x[2], x[3], x[4], x[5]
+        T, done, acc, wsum, count, median = carry
+        m, (ca, cb, cc), o, cutoff, ok, f, z = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
         dx = m[0] - px
         dy = m[1] - py
         sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
@@ -80,6 +82,7 @@ def composite_dense(means2d, conics, opacities, extents, valid, depths, features
             acc + w[:, None] * f[None, :],
             wsum + w,
             count + use.astype(jnp.int32),
+            jnp.where(use & (T > 0.5) & (next_T <= 0.5), z, median),
         )
         return carry, None
 
@@ -90,12 +93,14 @@ def composite_dense(means2d, conics, opacities, extents, valid, depths, features
         jnp.zeros((n_pix, features.shape[1])),
         jnp.zeros(n_pix),
         jnp.zeros(n_pix, jnp.int32),
+        jnp.zeros(n_pix),
     )
-    (T, done, acc, wsum, count), _ = jax.lax.scan(step, init, xs)
+    (T, done, acc, wsum, count, median), _ = jax.lax.scan(step, init, xs)
     diag = dict(
         stopped=done.reshape(height, width),
         count=count.reshape(height, width),
         final_T=T.reshape(height, width),
+        median=median.reshape(height, width),
     )
     return acc.reshape(height, width, -1), wsum.reshape(height, width, 1), diag
 
@@ -137,9 +142,9 @@ def render_reference(
     depth = proj.depths[:, None]
     if render_mode == "RGB":
         feats = rgb
-    elif render_mode in ("D", "ED"):
+    elif render_mode in ("D", "ED", "MD"):
         feats = depth
-    elif render_mode in ("RGB+D", "RGB+ED"):
+    elif render_mode in ("RGB+D", "RGB+ED", "RGB+MD"):
         feats = jnp.concatenate([rgb, depth], axis=1)
     else:
         raise ValueError(render_mode)
@@ -151,6 +156,8 @@ def render_reference(
     n_color = rgb.shape[1] if render_mode.startswith("RGB") else 0
     if render_mode.endswith("ED"):
         out = out.at[..., -1:].set(out[..., -1:] / jnp.maximum(alpha, 1e-10))
+    if render_mode.endswith("MD"):
+        out = out.at[..., -1].set(diag["median"])
     if backgrounds is not None and n_color:
         bg = jnp.concatenate(
             [jnp.broadcast_to(backgrounds, (n_color,)), jnp.zeros(out.shape[-1] - n_color)]

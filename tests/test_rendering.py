@@ -157,14 +157,16 @@ def _reference_fn(rasterize_mode, sh_degree):
     return jax.jit(fn)
 
 
-def expected_image(rgbd, alpha, render_mode, backgrounds):
+def expected_image(rgbd, alpha, render_mode, backgrounds, diag):
     """The render of `render_mode` from the reference RGB+D composite (the mode semantics)."""
     rgb, depth = rgbd[..., :3], rgbd[..., 3:]
     if backgrounds is not None:
         rgb = rgb + (1.0 - alpha) * backgrounds
     expected_depth = depth / jnp.maximum(alpha, 1e-10) if render_mode.endswith("ED") else depth
-    parts = dict(RGB=[rgb], D=[depth], ED=[expected_depth])
+    median = diag["median"][..., None]
+    parts = dict(RGB=[rgb], D=[depth], ED=[expected_depth], MD=[median])
     parts["RGB+D"] = parts["RGB+ED"] = [rgb, expected_depth]
+    parts["RGB+MD"] = [rgb, median]
     return jnp.concatenate(parts[render_mode], axis=-1)
 
 
@@ -236,6 +238,8 @@ FORWARD_CASES = [
     ("ED", "antialiased", False, True, 8),
     ("RGB+D", "antialiased", True, True, 16),
     ("RGB+ED", "classic", True, False, 16),
+    ("MD", "classic", False, False, 8),
+    ("RGB+MD", "antialiased", True, True, 16),
 ]
 
 
@@ -248,9 +252,9 @@ def test_forward_matches_reference(scene, mode, rmode, with_bg, use_sh, tile_siz
         rasterize_mode=rmode, backgrounds=bg, tile_size=tile_size,
     )  # fmt: skip
     rgbd, ref_alpha, diag = _reference_fn(rmode, sh_degree)(*_args(scene, use_sh))
-    assert render.shape == (H, W, {"RGB": 3, "D": 1, "ED": 1}.get(mode, 4))
+    assert render.shape == (H, W, {"RGB": 3, "D": 1, "ED": 1, "MD": 1}.get(mode, 4))
     assert alpha.shape == (H, W, 1)
-    assert_image_close(render, expected_image(rgbd, ref_alpha, mode, bg), diag)
+    assert_image_close(render, expected_image(rgbd, ref_alpha, mode, bg, diag), diag)
     assert_image_close(alpha, ref_alpha, diag)
     assert not bool(info["overflow"]) and not info["grown"]
     np.testing.assert_array_equal(info["visible"], diag["proj"].valid)
@@ -407,7 +411,7 @@ def test_eager_capacity_grows(scene):
     assert info["grown"] and not bool(info["overflow"])
     assert info["capacity"] >= int(info["num_intersections"]) > 8
     rgbd, ref_alpha, diag = _reference_fn("classic", None)(*_args(scene))
-    assert_image_close(render, expected_image(rgbd, ref_alpha, "RGB", None), diag)
+    assert_image_close(render, expected_image(rgbd, ref_alpha, "RGB", None, diag), diag)
 
 
 @functools.cache
@@ -426,7 +430,7 @@ def test_jit_overflow_is_reported_and_retry_fixes_it(scene):
     (render, _), info = fn(*_args(scene), capacity=64)
     assert bool(info["overflow"]) and int(info["num_intersections"]) > 64
     rgbd, ref_alpha, diag = _reference_fn("classic", None)(*_args(scene))
-    expected = expected_image(rgbd, ref_alpha, "RGB", None)
+    expected = expected_image(rgbd, ref_alpha, "RGB", None, diag)
     assert np.abs(np.asarray(render) - np.asarray(expected)).max() > 1e-2  # truncated lists
 
     (render, alpha), info, capacity = rendering.render_with_capacity_retry(fn, 64, *_args(scene))
@@ -457,7 +461,7 @@ def test_render_pytrees_equals_rasterization(scene):
     args = list(_args(scene, sh=True))
     args[3] = jnp.where(alive, scene["opacities"], 0.0)
     rgbd, ref_alpha, diag = _reference_fn("antialiased", 3)(*args)
-    assert_image_close(render, expected_image(rgbd, ref_alpha, "RGB+D", BACKGROUND), diag)
+    assert_image_close(render, expected_image(rgbd, ref_alpha, "RGB+D", BACKGROUND, diag), diag)
 
 
 def test_vmap_over_cameras(scene):
@@ -476,7 +480,7 @@ def test_vmap_over_cameras(scene):
     for i in range(2):
         cam_args = args[:5] + (viewmats[i], args[6])
         rgbd, ref_alpha, diag = _reference_fn("classic", None)(*cam_args)
-        assert_image_close(renders[i], expected_image(rgbd, ref_alpha, "RGB", None), diag)
+        assert_image_close(renders[i], expected_image(rgbd, ref_alpha, "RGB", None, diag), diag)
         assert_image_close(alphas[i], ref_alpha, diag)
 
 
@@ -492,3 +496,28 @@ def test_empty_scene_renders_background():
     )  # fmt: skip
     np.testing.assert_array_equal(alpha, 0.0)
     np.testing.assert_allclose(render, jnp.broadcast_to(BACKGROUND, (H, W, 3)))
+
+
+def test_median_depth_has_no_gradient_and_leaves_the_others_unchanged(scene):
+    """RGB+MD: the median channel's cotangent is dropped; the colour and alpha gradients are
+    those of RGB+D (whose gradients are checked against the reference above)."""
+    cot = _random_cotangent()
+
+    def loss(mode, with_depth):
+        def f(means, opacities, colors):
+            args = dict(zip(ARRAYS, _args(scene), strict=True))
+            args.update(means=means, opacities=opacities, colors=colors)
+            render, alpha, _ = gsplat_jax.rasterization(
+                *(args[k] for k in ARRAYS), width=W, height=H, render_mode=mode
+            )
+            channels = 4 if with_depth else 3
+            return jnp.sum(cot[..., :channels] * render[..., :channels]) + jnp.sum(
+                cot[..., 4:] * alpha
+            )
+
+        return jax.grad(f, argnums=(0, 1, 2))(scene["means"], scene["opacities"], scene["colors"])
+
+    with_median = loss("RGB+MD", True)
+    without = loss("RGB+D", False)
+    for a, b in zip(with_median, without, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
