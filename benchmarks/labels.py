@@ -4,12 +4,13 @@ r"""Labelling speed and occlusion accuracy of the annotation pipeline (orchard.b
   python -m benchmarks.labels --orchard=ORCHARD_DIR --mesh-splat   # the near-perfect splat
 
 Prints labels per second with each occlusion method on the orchard's photos ('paper', 'ours'
-with the depth test, 'ours/share' with the weight-share test), orbit views rendered (RGB +
-expected depth + labels) per second, and the occlusion report of each against the orchard's
-exact truth (visibility.jsonl): mae, bias (percentage points) and the
-mean estimate on truly unoccluded fruits. The annotations are simulated on the splat's dense
-point cloud, as the dataset build does. With --mesh-splat the splat is built from the orchard's
-meshes (orchard.mesh_splat), which isolates the labelling from the reconstruction's errors.
+with the depth test on expected depths, 'paper/MD' and 'ours/MD' on median depths, 'ours/share'
+with the weight-share test), orbit views rendered (RGB + depth + labels) per second, and the
+occlusion report of each against the orchard's exact truth (visibility.jsonl): mae, bias
+(percentage points) and the mean estimate on truly unoccluded fruits. The annotations are
+simulated on the splat's dense point cloud, as the dataset build does. With --mesh-splat the
+splat is built from the orchard's meshes (orchard.mesh_splat), which isolates the labelling
+from the reconstruction's errors.
 """
 
 from __future__ import annotations
@@ -49,6 +50,11 @@ def main() -> None:
     p.add_argument("--photos", type=int, default=20)
     p.add_argument("--views", type=int, default=20)
     p.add_argument("--num-points", type=int, default=2_000_000)
+    p.add_argument(
+        "--depth-modes",
+        default="ED,MD",
+        help="depths of the depth test to compare (labels.depth_mode)",
+    )
     args = p.parse_args()
     orchard_dir = pathlib.Path(args.orchard)
     config = build.default_config()
@@ -75,11 +81,14 @@ def main() -> None:
     names = [pathlib.Path(scene.names[i]).name for i in idx]
 
     results = {}
-    variants = [(m, "depth") for m in occlusion.METHODS] + [("ours", "share")]
-    for method, visibility in variants:
+    modes = args.depth_modes.split(",")
+    variants = [(m, "depth", d) for d in modes for m in occlusion.METHODS]
+    variants += [("ours", "share", "ED")]
+    for method, visibility, depth_mode in variants:
         cfg = ml_collections.ConfigDict(config.labels.to_dict())
-        cfg.method, cfg.visibility = method, visibility
+        cfg.method, cfg.visibility, cfg.depth_mode = method, visibility, depth_mode
         variant = method if visibility == "depth" else f"{method}/{visibility}"
+        variant += "" if depth_mode == "ED" else f"/{depth_mode}"
         labels.image_labels(
             fruits, cams[0], occlusion.scene_depth(splat, cams[0], cfg, fruits.owner), cfg
         )  # warm-up
@@ -112,7 +121,7 @@ def main() -> None:
         if k == 1:
             t0 = time.perf_counter()  # the first view compiles
         cam = Camera(jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32), width, height)
-        rendering.render(gs, cam, render_mode="RGB+ED")
+        rendering.render(gs, cam, render_mode="RGB+" + config.depth_mode)
         sd = occlusion.scene_depth(gs, cam, config.labels, fruits.owner)
         count += len(labels.image_labels(fruits, cam, sd, config.labels))
     seconds = time.perf_counter() - t0

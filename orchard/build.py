@@ -64,6 +64,13 @@ def default_config() -> ml_collections.ConfigDict:
     c.original = True
     c.rendered = True
     c.orbit = views.default_config()
+    # Depth of the splat in every depth image and in the per-tree masking: 'MD', the median
+    # depth (where the transmittance falls to 0.5), or 'ED', the expected depth (alpha-weighted
+    # mean of the Gaussians' depths, which blends a fruit with what is behind its edges and its
+    # semi-transparent surface: on the default orchard's photos ED lies a median 39 mm behind
+    # the true fruit surface, p90 0.47 m; MD 21 mm, p90 33 mm; benchmarks/depth). The occlusion
+    # tests of the labels have their own setting, labels.depth_mode.
+    c.depth_mode = "MD"
     return c
 
 
@@ -130,10 +137,28 @@ def _box_in_view(tree, camera: Camera) -> bool:
     )
 
 
-def _render_depth(gaussians, camera: Camera):
-    """(expected depth [H, W], alpha [H, W]) of a splat."""
-    depth, alpha, _ = rendering.render(gaussians, camera, render_mode="ED")
+DEPTH_MODES = ("MD", "ED")
+
+
+def _check_depth_mode(config) -> str:
+    if config.depth_mode not in DEPTH_MODES:
+        raise ValueError(f"depth_mode must be one of {DEPTH_MODES}, got {config.depth_mode!r}")
+    return config.depth_mode
+
+
+def _render_depth(gaussians, camera: Camera, mode: str):
+    """(depth [H, W] of render mode `mode` ('MD' or 'ED'), alpha [H, W]) of a splat."""
+    depth, alpha, _ = rendering.render(gaussians, camera, render_mode=mode)
     return np.asarray(depth[..., 0], np.float32), np.asarray(alpha[..., 0], np.float32)
+
+
+def _full_depth(splat, camera: Camera, sd, mode: str, labels_config) -> np.ndarray:
+    """[H, W] the full splat's depth for the per-tree masking (inf where nothing is seen):
+    the labels' scene depth `sd` when it is of the same mode."""
+    if mode == labels_config.depth_mode:
+        return sd.depth
+    depth, _ = _render_depth(splat, camera, mode)
+    return np.where(depth > 0, depth, np.inf)
 
 
 def _photo_cameras(camera: Camera, patches) -> list[tuple[str, Camera, tuple]]:
@@ -157,6 +182,7 @@ def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Pa
     other_cfg = ml_collections.ConfigDict(config.labels.to_dict())
     other_cfg.method = other
     estimates = {config.labels.method: [], other: [], "truth": []}
+    mode = _check_depth_mode(config)
     images = scene_io.load_images(scene)
     cams = scene_io.cameras(scene)
     bar = ProgressBar(len(cams))
@@ -178,11 +204,12 @@ def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Pa
                             estimates[other].append(alt_occ[fid])
                             estimates["truth"].append(truth[key])
                 renders = {
-                    tid: _render_depth(gs, cam)
+                    tid: _render_depth(gs, cam, mode)
                     for tid, gs in tree_gs.items()
                     if _box_in_view(trees_by_id[tid], cam)
                 }
-                for ti in masking.split_by_tree(img, sd.depth, renders, config.masking):
+                full = _full_depth(splat, cam, sd, mode, config.labels)
+                for ti in masking.split_by_tree(img, full, renders, config.masking):
                     writer.add(
                         f"{stem}{suffix}_t{ti.tree:02d}", split_of[ti.tree], ti.tree, "original",
                         ti.image, ti.depth, np.asarray(cam.K), np.asarray(cam.cam_from_world),
@@ -195,6 +222,7 @@ def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Pa
 
 def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
     """The dataset of orbit views around every tree, rendered from the tree's splat."""
+    mode = _check_depth_mode(config)
     jobs = []
     for t in trees:
         poses, K, width, height = views.orbit_cameras(t.center, config.orbit)
@@ -205,7 +233,7 @@ def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
         for j, (t, k, pose, K, width, height) in enumerate(jobs):
             tid = int(t.id)
             cam = Camera(jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32), width, height)
-            rgb, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+ED")
+            rgb, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+" + mode)
             rgb, alpha = np.asarray(rgb), np.asarray(alpha[..., 0])
             depth = np.where(alpha >= config.masking.alpha_threshold, rgb[..., 3], 0.0)
             sd = occlusion.scene_depth(tree_gs[tid], cam, config.labels, fruits.owner)
@@ -232,6 +260,7 @@ def read_truth(scene_dir: pathlib.Path) -> dict | None:
 
 def build_datasets(config, out) -> dict:
     """Runs the whole build into `out` (see the module docstring); returns the build summary."""
+    _check_depth_mode(config)  # before any work
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scene_dir = pathlib.Path(config.orchard)

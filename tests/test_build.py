@@ -1,8 +1,10 @@
 """orchard.build: the dataset build from a scene, its splat and the 3D annotations."""
 
 import json
+import pathlib
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -30,6 +32,14 @@ def test_unknown_annotation_source(smoke_orchard, tmp_path):
     c.annotations.source = "guess"
     with pytest.raises(ValueError, match="annotations.source"):
         build.load_annotations(c, smoke_orchard, None, [], tmp_path)
+
+
+def test_unknown_depth_mode_is_refused_before_any_work(smoke_orchard, tmp_path):
+    c = _config(smoke_orchard, tmp_path / "x.ply")
+    c.depth_mode = "mean"
+    with pytest.raises(ValueError, match="depth_mode must be one of"):
+        build.build_datasets(c, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 def test_read_truth_keys_by_image_and_fruit(smoke_orchard):
@@ -65,6 +75,19 @@ def test_build_on_the_mesh_splat(smoke_orchard, tmp_path):
             s = ds.samples[0]
             img, depth = ds.image(s), ds.depth(s)
             assert np.all(img[depth == 0] == 0)  # masked pixels are black and have no depth
+            # On the fruits (away from their edges) the median depth of the near-perfect mesh
+            # splat is the true surface's.
+            errors = []
+            for s in ds.samples:
+                stem, depth = pathlib.Path(s.origin).stem, ds.depth(s)
+                exact = cv2.imread(str(smoke_orchard / "depth" / f"{stem}.png"), -1) / 1000.0
+                fruit = cv2.imread(str(smoke_orchard / "instances" / f"{stem}.png"), -1) > 0
+                fruit = cv2.erode(fruit.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+                kept = (depth > 0) & (exact > 0) & fruit
+                errors.append(np.abs(depth[kept] - exact[kept]))
+            errors = np.concatenate(errors)
+            assert errors.size >= 20
+            assert np.median(errors) < 0.005
     report = json.loads((tmp_path / "b" / "occlusion_report.json").read_text())
     assert set(report) == {"paper", "ours"} and report["ours"]["n_labels"] > 0
     assert summary["num_annotations"] > 0

@@ -75,7 +75,7 @@ def _scene(g, fruit_ids):
     """The full render of a splat whose Gaussians fruit_ids belong to fruit 0."""
     owner = np.full(g.capacity, -1)
     owner[fruit_ids] = 0
-    return occlusion.scene_depth(g, fs.camera(), occlusion.default_config(), owner)
+    return occlusion.scene_depth(g, fs.camera(), _config("ours", depth_mode="ED"), owner)
 
 
 @pytest.fixture(scope="module")
@@ -91,10 +91,11 @@ def test_fruit_half_behind_a_plane_reads_half_occluded(half, method, visibility,
     """The plane's edge is blurred by its Gaussians: its alpha is 0.5 about a pixel right of the
     fruit's centre column, so a little more than half the fruit is hidden. 'share' finds
     exactly the fruit pixels where the plane alone has alpha > 0.5; the depth test also counts
-    the plane's faint fringe (alpha > tol / gap, about 0.25 here) as occluding."""
+    the plane's faint fringe (alpha > tol / gap, about 0.25 here) as occluding, on expected
+    depths; on median depths it agrees with 'share'."""
     g, fruit_ids, plane_ids, scene = half
     cam = fs.camera()
-    config = _config(method, visibility=visibility)
+    config = _config(method, visibility=visibility, depth_mode="ED")
     ids = np.repeat(fruit_ids, -(-points // len(fruit_ids)))[:points]
     cloud = fs.cloud(3, CENTER, RADIUS, points, (0.6, 0, -0.8), ids)
     box = (np.asarray(CENTER), np.full(3, 2 * RADIUS), np.eye(3), np.asarray([1.0, 0, 0]))
@@ -116,6 +117,12 @@ def test_fruit_half_behind_a_plane_reads_half_occluded(half, method, visibility,
         config.visibility = "depth"
         depth_test = labels.image_labels(fruits, cam, scene, config)
         assert depth_test.occlusion[0] == pytest.approx(0.575, abs=0.02)
+        # On median depths the fringe is not in front (the plane is where its alpha passes
+        # 0.5): the depth test then agrees with 'share'.
+        config.depth_mode = "MD"
+        md_scene = occlusion.scene_depth(g, cam, config, fruits.owner)
+        md_test = labels.image_labels(fruits, cam, md_scene, config)
+        assert md_test.occlusion[0] == pytest.approx(hidden[sil.mask].mean(), abs=0.01)
     else:
         assert lab.occlusion[0] == pytest.approx(0.575, abs=0.02)
     # The calyx, on the visible right half, tilted towards the camera.
@@ -173,3 +180,11 @@ def test_occlusion_report_and_its_files(tmp_path):
     occlusion.write_scatter(tmp_path / "scatter.png", {"ours": (est, tru), "paper": (tru, tru)})
     assert (tmp_path / "scatter.png").read_bytes()[:4] == b"\x89PNG"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["occlusion_report.json", "scatter.png"]
+
+
+def test_unknown_depth_mode_is_refused(half):
+    g, fruit_ids, _, _ = half
+    config = occlusion.default_config()
+    config.depth_mode = "mean"
+    with pytest.raises(ValueError, match="labels.depth_mode must be one of"):
+        occlusion.scene_depth(g, fs.camera(), config)
