@@ -17,12 +17,11 @@ import argparse
 import pathlib
 
 import cv2
-import jax.numpy as jnp
 import numpy as np
 
 from gsplat_jax import rendering
-from gsplat_jax.camera import Camera
 from gsplat_jax.io import colmap, ply
+from gsplat_jax.io import scene as scene_io
 
 MODES = ("ED", "MD")
 
@@ -57,9 +56,7 @@ def main() -> None:
         exact = _read_png(orchard / "depth" / f"{stem}.png") / 1000.0
         fruit = _read_png(orchard / "instances" / f"{stem}.png") > 0
         interior = cv2.erode(fruit.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-        cam = Camera(jnp.asarray(scene.Ks[i], jnp.float32),
-                     jnp.asarray(scene.cam_from_world[i], jnp.float32),
-                     int(scene.widths[i]), int(scene.heights[i]))  # fmt: skip
+        (cam,) = scene_io.cameras(scene, [i])
         for mode in MODES:
             depth, alpha, _ = rendering.render(splat, cam, render_mode=mode)
             depth, alpha = np.asarray(depth[..., 0]), np.asarray(alpha[..., 0])

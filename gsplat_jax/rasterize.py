@@ -165,8 +165,8 @@ def _forward_group(tiles, params, feats, bins: TileBins, tiling: _Tiling):
             T, done = new_T, done | terms["stop"]
         return k + tiling.unroll, T, done, acc, med
 
-    zeros = jnp.zeros(px.shape)
-    init = (jnp.int32(0), jnp.ones(px.shape), ~inside, jnp.zeros(px.shape + feats.shape[1:]), zeros)
+    med = jnp.zeros(px.shape) if c >= 0 else None  # None: no carry
+    init = (jnp.int32(0), jnp.ones(px.shape), ~inside, jnp.zeros(px.shape + feats.shape[1:]), med)
     _, _, _, acc, med = jax.lax.while_loop(_loop_cond(start, end), body, init)
     return acc if c < 0 else acc.at[..., c].set(med)
 

@@ -137,13 +137,8 @@ def _box_in_view(tree, camera: Camera) -> bool:
     )
 
 
-DEPTH_MODES = ("MD", "ED")
-
-
 def _check_depth_mode(config) -> str:
-    if config.depth_mode not in DEPTH_MODES:
-        raise ValueError(f"depth_mode must be one of {DEPTH_MODES}, got {config.depth_mode!r}")
-    return config.depth_mode
+    return occlusion.check_depth_mode(config.depth_mode, "depth_mode")
 
 
 def _render_depth(gaussians, camera: Camera, mode: str):
@@ -260,7 +255,8 @@ def read_truth(scene_dir: pathlib.Path) -> dict | None:
 
 def build_datasets(config, out) -> dict:
     """Runs the whole build into `out` (see the module docstring); returns the build summary."""
-    _check_depth_mode(config)  # before any work
+    _check_depth_mode(config)  # both depth settings before any work
+    occlusion.check_depth_mode(config.labels.depth_mode, "labels.depth_mode")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scene_dir = pathlib.Path(config.orchard)

@@ -80,11 +80,15 @@ def default_config() -> ml_collections.ConfigDict:
 DEPTH_MODES = ("ED", "MD")
 
 
-def _depth_mode(config) -> str:
-    mode = config.depth_mode
+def check_depth_mode(mode: str, name: str) -> str:
+    """`mode` if it is one of DEPTH_MODES, else ValueError naming the setting `name`."""
     if mode not in DEPTH_MODES:
-        raise ValueError(f"labels.depth_mode must be one of {DEPTH_MODES}, got {mode!r}")
+        raise ValueError(f"{name} must be one of {DEPTH_MODES}, got {mode!r}")
     return mode
+
+
+def _depth_mode(config) -> str:
+    return check_depth_mode(config.depth_mode, "labels.depth_mode")
 
 
 @dataclasses.dataclass

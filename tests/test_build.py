@@ -34,10 +34,12 @@ def test_unknown_annotation_source(smoke_orchard, tmp_path):
         build.load_annotations(c, smoke_orchard, None, [], tmp_path)
 
 
-def test_unknown_depth_mode_is_refused_before_any_work(smoke_orchard, tmp_path):
+@pytest.mark.parametrize("setting", ["depth_mode", "labels.depth_mode"])
+def test_unknown_depth_mode_is_refused_before_any_work(smoke_orchard, tmp_path, setting):
     c = _config(smoke_orchard, tmp_path / "x.ply")
-    c.depth_mode = "mean"
-    with pytest.raises(ValueError, match="depth_mode must be one of"):
+    node = c.labels if setting.startswith("labels.") else c
+    node.depth_mode = "mean"
+    with pytest.raises(ValueError, match=f"^{setting} must be one of"):
         build.build_datasets(c, tmp_path / "out")
     assert not (tmp_path / "out").exists()
 

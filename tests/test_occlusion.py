@@ -183,7 +183,7 @@ def test_occlusion_report_and_its_files(tmp_path):
 
 
 def test_unknown_depth_mode_is_refused(half):
-    g, fruit_ids, _, _ = half
+    g = half[0]
     config = occlusion.default_config()
     config.depth_mode = "mean"
     with pytest.raises(ValueError, match="labels.depth_mode must be one of"):
