@@ -218,6 +218,9 @@ def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Pa
 def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
     """The dataset of orbit views around every tree, rendered from the tree's splat."""
     mode = _check_depth_mode(config)
+    one_render = mode == config.labels.depth_mode and (
+        config.masking.alpha_threshold >= config.labels.scene_min_alpha
+    )
     jobs = []
     for t in trees:
         poses, K, width, height = views.orbit_cameras(t.center, config.orbit)
@@ -228,13 +231,21 @@ def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
         for j, (t, k, pose, K, width, height) in enumerate(jobs):
             tid = int(t.id)
             cam = Camera(jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32), width, height)
-            rgb, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+" + mode)
-            rgb, alpha = np.asarray(rgb), np.asarray(alpha[..., 0])
-            depth = np.where(alpha >= config.masking.alpha_threshold, rgb[..., 3], 0.0)
-            sd = occlusion.scene_depth(tree_gs[tid], cam, config.labels, fruits.owner)
+            # Image, depth and labels from one render where the labels' depth is the image's
+            # (same mode; no pixel the masking threshold keeps lost to scene_min_alpha).
+            if one_render:
+                sd = occlusion.scene_depth(tree_gs[tid], cam, config.labels, fruits.owner, rgb=True)
+                rgb = sd.rgb
+                depth = np.where(np.isfinite(sd.depth), sd.depth, 0.0)
+                alpha = sd.alpha
+            else:
+                out, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+" + mode)
+                rgb, depth, alpha = np.asarray(out[..., :3]), np.asarray(out[..., 3]), alpha[..., 0]
+                sd = occlusion.scene_depth(tree_gs[tid], cam, config.labels, fruits.owner)
+            depth = np.where(np.asarray(alpha) >= config.masking.alpha_threshold, depth, 0.0)
             lab = labels.image_labels(fruits, cam, sd, config.labels)
             writer.add(
-                f"t{tid:02d}_v{k:05d}", t.split, tid, "rendered", _to_uint8(rgb[..., :3]), depth,
+                f"t{tid:02d}_v{k:05d}", t.split, tid, "rendered", _to_uint8(rgb), depth,
                 K, pose, lab.select(lab.tree == tid), origin=f"tree {tid} view {k}",
             )  # fmt: skip
             bar.update(j + 1, stage="orbit views")

@@ -40,16 +40,18 @@ method against the truth (e.g. the synthetic orchard's visibility.jsonl).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import pathlib
 
+import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from gsplat_jax import rendering
-from gsplat_jax.camera import Camera
+from gsplat_jax import binning, rendering, sh
+from gsplat_jax.camera import Camera, camera_center
 from gsplat_jax.gaussians import Gaussians
 
 METHODS = ("paper", "ours")
@@ -97,12 +99,14 @@ class SceneDepth:
     where the splat's alpha is under `scene_min_alpha` or it has no median depth), alpha
     [H, W]; with fruit owners given, also fruit_weight [H, W] (the summed blending weight of
     all fruits' Gaussians) and fruit_index [H, W] (their weighted mean of fruit index + 1; 0
-    where no fruit contributes)."""
+    where no fruit contributes); when asked for, rgb [H, W, 3] the splat's colours on a black
+    background (not clipped)."""
 
     depth: np.ndarray
     alpha: np.ndarray
     fruit_weight: np.ndarray | None = None
     fruit_index: np.ndarray | None = None
+    rgb: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -129,35 +133,54 @@ class FruitGaussians:
     opacities: np.ndarray
 
 
-def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None) -> SceneDepth:
+def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None, rgb=False) -> SceneDepth:
     """The full splat's render for the occlusion tests, once per image, shared by its fruits.
+
+    One pass renders every channel asked for: the depth, the fruits' weight channels when
+    `owner` is given, and the colours when `rgb` is set (a novel view's image and its labels'
+    depth from the same render).
 
     Args:
       gaussians: the full splat [N].
       camera: the image's camera.
       owner: optional [N] int, the index of the fruit each Gaussian belongs to (-1: none),
         e.g. `orchard.labels.Fruits.owner`; needed by 'ours' with visibility 'share'.
+      rgb: also render the splat's colours (its SH seen from the camera) into `SceneDepth.rgb`.
     """
-    if owner is None:
-        depth, alpha, _ = rendering.render(gaussians, camera, render_mode=_depth_mode(config))
-        weight = index = None
-    else:
+    mode = _depth_mode(config)
+    feats = []
+    if rgb:
+        centre = camera_center(jnp.asarray(camera.cam_from_world, jnp.float32), xnp=jnp)
+        feats.append(sh.eval_sh(gaussians.sh_degree, gaussians.sh, gaussians.means - centre))
+    n_rgb = 3 if rgb else 0
+    if owner is not None:
         owner = np.asarray(owner)
         if owner.shape != (gaussians.capacity,):
             raise ValueError(f"owner must be [{gaussians.capacity}], got {owner.shape}")
         ind = (owner >= 0).astype(np.float32)
-        feats = jnp.asarray(np.stack([ind, ind * (owner + 1)], -1), jnp.float32)
+        feats.append(jnp.asarray(np.stack([ind, ind * (owner + 1)], -1), jnp.float32))
+    if feats:
         out, alpha, _ = rendering.rasterization(
-            gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities, feats,
-            jnp.asarray(camera.cam_from_world, jnp.float32), jnp.asarray(camera.K, jnp.float32),
-            width=camera.width, height=camera.height, render_mode="RGB+" + _depth_mode(config),
+            gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities,
+            jnp.concatenate(feats, axis=1), jnp.asarray(camera.cam_from_world, jnp.float32),
+            jnp.asarray(camera.K, jnp.float32), width=camera.width, height=camera.height,
+            render_mode="RGB+" + mode,
         )  # fmt: skip
         out = np.asarray(out)
-        depth, weight = out[..., 2:], out[..., 0]
-        index = np.where(weight > 1e-6, out[..., 1] / np.maximum(weight, 1e-6), 0.0)
-    depth, alpha = np.asarray(depth[..., 0], np.float32), np.asarray(alpha[..., 0], np.float32)
+    else:
+        out, alpha, _ = rendering.render(gaussians, camera, render_mode=mode)
+        out = np.asarray(out)
+    depth = out[..., -1]
+    weight = index = None
+    if owner is not None:
+        weight = out[..., n_rgb]
+        index = np.where(weight > 1e-6, out[..., n_rgb + 1] / np.maximum(weight, 1e-6), 0.0)
+    depth, alpha = np.asarray(depth, np.float32), np.asarray(alpha[..., 0], np.float32)
     depth = np.where((alpha >= config.scene_min_alpha) & (depth > 0), depth, np.inf)
-    return SceneDepth(depth, alpha, weight, None if index is None else index.astype(np.float32))
+    return SceneDepth(
+        depth, alpha, weight, None if index is None else index.astype(np.float32),
+        out[..., :3] if rgb else None,
+    )  # fmt: skip
 
 
 def padded_count(n: int) -> int:
@@ -291,6 +314,33 @@ def gaussian_silhouettes(fruits: list, camera: Camera, config) -> list:
     return out
 
 
+ALONE_TILE = 16  # tile size of the fruit-alone renders
+
+
+def alone_capacity(num_gaussians: int, side: int) -> int:
+    """A (tile, Gaussian) buffer that no render of `num_gaussians` into a side x side crop can
+    overflow: every Gaussian in every fine tile, and SUBTILES x every coarse tile (the coarse
+    buffer is capacity // SUBTILES long; `gsplat_jax.binning.count_intersections`)."""
+    fine = binning.tile_grid(side, side, ALONE_TILE)
+    coarse = binning.tile_grid(side, side, ALONE_TILE * binning.SUBTILES)
+    tiles = max(fine[0] * fine[1], binning.SUBTILES * coarse[0] * coarse[1])
+    return rendering.round_up_capacity(tiles * num_gaussians)
+
+
+@functools.partial(jax.jit, static_argnames=("side", "mode", "near"))
+def _alone_render(means, quats, scales, opacities, pose, K, *, side, mode, near):
+    """One fruit's Gaussians [G] rendered alone into a side x side crop (intrinsics K): one
+    compiled program per (G, side), its buffer `alone_capacity`, so that a build labelling
+    thousands of images compiles a handful. -> depth [side, side, 1], alpha [side, side, 1],
+    overflow (a bool array, always False)."""
+    depth, alpha, info = rendering.rasterization(
+        means, quats, scales, opacities, jnp.zeros((means.shape[0], 1), jnp.float32), pose, K,
+        width=side, height=side, render_mode=mode, near_plane=near, tile_size=ALONE_TILE,
+        capacity=alone_capacity(means.shape[0], side),
+    )  # fmt: skip
+    return depth, alpha, info["overflow"]
+
+
 def _render_one(fg: FruitGaussians, K, pose, camera: Camera, config) -> Silhouette | None:
     live = fg.opacities > 0
     cam = fg.means[live] @ pose[:3, :3].T + pose[:3, 3]
@@ -309,18 +359,20 @@ def _render_one(fg: FruitGaussians, K, pose, camera: Camera, config) -> Silhouet
         return None
     side = _round_up(max(x1 - x0, y1 - y0), steps_per_octave=2, minimum=16)
     crop_K = K - np.asarray([[0, 0, x0], [0, 0, y0], [0, 0, 0]], np.float64)
-    depth, alpha, _ = rendering.rasterization(
-        jnp.asarray(fg.means), jnp.asarray(fg.quats), jnp.asarray(fg.scales),
-        jnp.asarray(fg.opacities), jnp.zeros((len(fg.means), 1), jnp.float32),
-        jnp.asarray(pose, jnp.float32), jnp.asarray(crop_K, jnp.float32),
-        width=side, height=side, render_mode=_depth_mode(config), near_plane=config.near_m,
+    depth, alpha, overflow = _alone_render(
+        fg.means, fg.quats, fg.scales, fg.opacities, np.asarray(pose, np.float32),
+        np.asarray(crop_K, np.float32), side=side, mode=_depth_mode(config),
+        near=float(config.near_m),
     )  # fmt: skip
+    if bool(overflow):  # cannot happen: the buffer holds every (tile, Gaussian) pair
+        raise RuntimeError(f"fruit-alone render overflowed its buffer (side {side})")
     h, w = y1 - y0, x1 - x0
-    alpha = np.asarray(alpha[:h, :w, 0])
+    # Sliced on the host: slicing a device array compiles a program per (h, w).
+    alpha = np.asarray(alpha)[:h, :w, 0]
     mask = alpha > config.alpha_threshold
     if not mask.any():
         return None
-    depth = np.where(mask, np.asarray(depth[:h, :w, 0]), np.inf).astype(np.float32)
+    depth = np.where(mask, np.asarray(depth)[:h, :w, 0], np.inf).astype(np.float32)
     return Silhouette(x0, y0, mask, depth, alpha.astype(np.float32))
 
 

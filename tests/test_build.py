@@ -90,7 +90,33 @@ def test_build_on_the_mesh_splat(smoke_orchard, tmp_path):
             errors = np.concatenate(errors)
             assert errors.size >= 20
             assert np.median(errors) < 0.005
+        else:  # an orbit view's image and depth are its tree splat's render (one pass)
+            s = ds.samples[0]
+            out, alpha = _tree_render(smoke_orchard, tmp_path / "splat.ply", s)
+            colour = np.clip(np.round(out[..., :3] * 255.0), 0, 255)
+            assert np.abs(ds.image(s).astype(float) - colour).max() <= 1
+            depth = np.where(alpha >= 0.5, out[..., 3], 0.0)
+            np.testing.assert_allclose(ds.depth(s), depth, atol=5.1e-4)  # uint16 millimetres
+            assert (ds.depth(s) > 0).mean() > 0.05
     report = json.loads((tmp_path / "b" / "occlusion_report.json").read_text())
     assert set(report) == {"paper", "ours"} and report["ours"]["n_labels"] > 0
     assert summary["num_annotations"] > 0
     assert (tmp_path / "b" / "annotations3d" / "annotations3d.json").exists()
+
+
+def _tree_render(scene, splat_ply, sample):
+    """(RGB+MD render [H, W, 4], alpha [H, W]) of the sample's tree splat at its camera."""
+    import jax.numpy as jnp
+
+    from gsplat_jax import rendering
+    from gsplat_jax.camera import Camera
+    from orchard import annotations, tree_splats
+
+    tree = {t.id: t for t in annotations.read_trees(scene / "trees.json")}[sample.tree]
+    gs = tree_splats.tree_gaussians(ply.read_ply(splat_ply), tree, keep_capacity=True)
+    cam = Camera(
+        jnp.asarray(sample.K, jnp.float32), jnp.asarray(sample.cam_from_world, jnp.float32),
+        sample.width, sample.height,
+    )  # fmt: skip
+    out, alpha, _ = rendering.render(gs, cam, render_mode="RGB+MD")
+    return np.asarray(out), np.asarray(alpha[..., 0])

@@ -188,3 +188,91 @@ def test_unknown_depth_mode_is_refused(half):
     config.depth_mode = "mean"
     with pytest.raises(ValueError, match="labels.depth_mode must be one of"):
         occlusion.scene_depth(g, fs.camera(), config)
+
+
+def test_scene_depth_with_rgb_is_one_pass_of_the_separate_renders(half):
+    """scene_depth(..., rgb=True) (a novel view's image, depth and fruit channels in one pass)
+    equals the colour render and the depth-only scene_depth, with SH of degree 2 and with or
+    without owners."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    g, fruit_ids, _, _ = half
+    rng = np.random.default_rng(4)
+    rest = rng.normal(0.0, 0.3, (g.capacity, 8, 3)).astype(np.float32)
+    g = dataclasses.replace(g, sh=jnp.concatenate([g.sh, jnp.asarray(rest)], axis=1))
+    assert g.sh_degree == 2
+    pose = np.eye(4)
+    pose[:3, 3] = [0.01, -0.02, 0.05]  # off the axis, so the SH directions vary
+    cam = fs.camera(pose=pose)
+    config = _config("ours", depth_mode="MD")
+    owner = np.full(g.capacity, -1)
+    owner[fruit_ids] = 0
+    colour, _, _ = rendering.render(g, cam, render_mode="RGB")
+    for own in (owner, None):
+        one = occlusion.scene_depth(g, cam, config, own, rgb=True)
+        ref = occlusion.scene_depth(g, cam, config, own)
+        assert ref.rgb is None
+        np.testing.assert_allclose(one.rgb, np.asarray(colour), rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(one.depth, ref.depth)
+        np.testing.assert_allclose(one.alpha, ref.alpha, rtol=1e-6, atol=1e-7)
+        if own is not None:
+            np.testing.assert_allclose(one.fruit_weight, ref.fruit_weight, atol=1e-6)
+            np.testing.assert_allclose(one.fruit_index, ref.fruit_index, atol=1e-5)
+            assert one.fruit_weight.max() > 0.9
+    assert float(np.std(np.asarray(colour)[..., 0])) > 0.05  # the SH terms matter
+
+
+def test_fruit_alone_renders_never_overflow_and_compile_once_per_size():
+    """A fruit of huge Gaussians (each covering every tile of its crop) fits the buffer of
+    `alone_capacity`; the compiled render equals the eager, exactly sized one; and crops of the
+    same padded side but different sizes (a fruit clipped by images of different widths) reuse
+    one compiled program (a host-side crop: slicing the device array compiled one per size)."""
+    import logging
+
+    import jax
+
+    g, (ids,) = fs.splat(fs.fruit_discs(CENTER, RADIUS, n=200))
+    big = occlusion.FruitGaussians(
+        np.asarray(g.means, np.float32), np.asarray(g.quats, np.float32),
+        np.full((200, 3), 0.03, np.float32), np.full(200, 0.9, np.float32),
+    )  # fmt: skip
+    side, capacity = 64, occlusion.alone_capacity(200, 64)
+    K = fs.camera(width=side, height=side).K.astype(np.float32)
+    depth, alpha, overflow = occlusion._alone_render(
+        big.means, big.quats, big.scales, big.opacities, np.eye(4, dtype=np.float32), K,
+        side=side, mode="MD", near=0.01,
+    )  # fmt: skip
+    ref, ref_alpha, info = rendering.rasterization(
+        big.means, big.quats, big.scales, big.opacities, np.zeros((200, 1), np.float32),
+        np.eye(4, dtype=np.float32), K, width=side, height=side, render_mode="MD",
+    )  # fmt: skip
+    assert not bool(overflow) and int(info["num_intersections"]) <= capacity
+    assert int(info["num_intersections"]) > 0.9 * 16 * 200  # every Gaussian in all 16 tiles
+    np.testing.assert_allclose(np.asarray(depth), np.asarray(ref), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(alpha), np.asarray(ref_alpha), rtol=1e-6)
+
+    fruit = occlusion.fruit_gaussians(g, ids)
+    config = _config("ours")
+    # The fruit spans columns 8..56 of the 64-px view: images cut to fewer columns clip it.
+    (first,) = occlusion.gaussian_silhouettes([fruit], _clipped_camera(50), config)
+    shapes, compiled = {first.mask.shape}, []
+    handler = logging.Handler()
+    handler.emit = lambda record: compiled.append(record.getMessage())
+    logging.getLogger("jax").addHandler(handler)
+    try:
+        with jax.log_compiles():
+            for width in (48, 46, 44, 42):
+                (sil,) = occlusion.gaussian_silhouettes([fruit], _clipped_camera(width), config)
+                shapes.add(sil.mask.shape)
+    finally:
+        logging.getLogger("jax").removeHandler(handler)
+    assert len(shapes) == 5
+    assert not [m for m in compiled if "Compiling" in m], compiled
+
+
+def _clipped_camera(width: int):
+    """fs.camera's 64 x 64 view with its image cut to `width` columns (principal point kept)."""
+    cam = fs.camera(64, 64)
+    return type(cam)(K=cam.K, cam_from_world=cam.cam_from_world, width=width, height=64)
