@@ -25,7 +25,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from gsplat_jax import rendering
 from gsplat_jax.camera import Camera
 from gsplat_jax.io import colmap, ply
 from gsplat_jax.io import scene as scene_io
@@ -121,8 +120,7 @@ def main() -> None:
         if k == 1:
             t0 = time.perf_counter()  # the first view compiles
         cam = Camera(jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32), width, height)
-        rendering.render(gs, cam, render_mode="RGB+" + config.depth_mode)
-        sd = occlusion.scene_depth(gs, cam, config.labels, fruits.owner)
+        sd = occlusion.scene_depth(gs, cam, config.labels, fruits.owner, rgb=True)  # as the build
         count += len(labels.image_labels(fruits, cam, sd, config.labels))
     seconds = time.perf_counter() - t0
     print(f"orbit views: {len(poses) - 1} views of {width}x{height} in {seconds:.1f} s "

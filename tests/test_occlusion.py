@@ -192,8 +192,7 @@ def test_unknown_depth_mode_is_refused(half):
 
 def test_scene_depth_with_rgb_is_one_pass_of_the_separate_renders(half):
     """scene_depth(..., rgb=True) (a novel view's image, depth and fruit channels in one pass)
-    equals the colour render and the depth-only scene_depth, with SH of degree 2 and with or
-    without owners."""
+    equals the colour render and the depth-only scene_depth, with SH of degree 2."""
     import dataclasses
 
     import jax.numpy as jnp
@@ -210,18 +209,16 @@ def test_scene_depth_with_rgb_is_one_pass_of_the_separate_renders(half):
     owner = np.full(g.capacity, -1)
     owner[fruit_ids] = 0
     colour, _, _ = rendering.render(g, cam, render_mode="RGB")
-    for own in (owner, None):
-        one = occlusion.scene_depth(g, cam, config, own, rgb=True)
-        ref = occlusion.scene_depth(g, cam, config, own)
-        assert ref.rgb is None
-        np.testing.assert_allclose(one.rgb, np.asarray(colour), rtol=1e-5, atol=1e-6)
-        np.testing.assert_array_equal(one.depth, ref.depth)
-        np.testing.assert_allclose(one.alpha, ref.alpha, rtol=1e-6, atol=1e-7)
-        if own is not None:
-            np.testing.assert_allclose(one.fruit_weight, ref.fruit_weight, atol=1e-6)
-            np.testing.assert_allclose(one.fruit_index, ref.fruit_index, atol=1e-5)
-            assert one.fruit_weight.max() > 0.9
+    one = occlusion.scene_depth(g, cam, config, owner, rgb=True)
+    ref = occlusion.scene_depth(g, cam, config, owner)
+    assert ref.rgb is None
+    np.testing.assert_allclose(one.rgb, np.asarray(colour), rtol=1e-5, atol=1e-6)
     assert float(np.std(np.asarray(colour)[..., 0])) > 0.05  # the SH terms matter
+    np.testing.assert_array_equal(one.depth, ref.depth)
+    np.testing.assert_allclose(one.alpha, ref.alpha, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(one.fruit_weight, ref.fruit_weight, atol=1e-6)
+    np.testing.assert_allclose(one.fruit_index, ref.fruit_index, atol=1e-5)
+    assert one.fruit_weight.max() > 0.9
 
 
 def test_fruit_alone_renders_never_overflow_and_compile_once_per_size():

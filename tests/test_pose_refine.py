@@ -96,6 +96,7 @@ def _rotation_error(pose, true_pose) -> float:
     )
 
 
+@pytest.mark.slow  # ~40 s: a 2-core CPU training run
 def test_training_refines_a_perturbed_camera(tiny_scene, tmp_path):
     """View 3's pose is off by 0.027 rad and 4 cm in the model (1.41 px mean reprojection error
     of the true Gaussian centres); 150 steps with pose refinement (pose_lr 1e-3) bring it to

@@ -132,6 +132,7 @@ def _leaves(state) -> dict:
     return {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in flat}
 
 
+@pytest.mark.slow  # ~55 s: two more training runs on the 2-core CPU
 def test_resume_matches_one_run(fitted, tiny_scene, tmp_path, monkeypatch):
     """Training stopped at step 60 (right after its checkpoint) and resumed to 150 ends with
     bitwise the same state (Gaussians, Adam moments, MCMC state, RNG key) and the same PLY as
