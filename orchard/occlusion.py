@@ -51,7 +51,7 @@ import ml_collections
 import numpy as np
 
 from gsplat_jax import binning, rendering, sh
-from gsplat_jax.camera import Camera, camera_center
+from gsplat_jax.camera import Camera, camera_center, crop_intrinsics
 from gsplat_jax.gaussians import Gaussians
 
 METHODS = ("paper", "ours")
@@ -166,10 +166,9 @@ def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None, rgb=Fa
             jnp.asarray(camera.K, jnp.float32), width=camera.width, height=camera.height,
             render_mode="RGB+" + mode,
         )  # fmt: skip
-        out = np.asarray(out)
     else:
         out, alpha, _ = rendering.render(gaussians, camera, render_mode=mode)
-        out = np.asarray(out)
+    out = np.asarray(out)
     depth = out[..., -1]
     weight = index = None
     if owner is not None:
@@ -358,7 +357,7 @@ def _render_one(fg: FruitGaussians, K, pose, camera: Camera, config) -> Silhouet
     if x1 <= x0 or y1 <= y0:
         return None
     side = _round_up(max(x1 - x0, y1 - y0), steps_per_octave=2, minimum=16)
-    crop_K = K - np.asarray([[0, 0, x0], [0, 0, y0], [0, 0, 0]], np.float64)
+    crop_K = crop_intrinsics(K, x0, y0)
     depth, alpha, overflow = _alone_render(
         fg.means, fg.quats, fg.scales, fg.opacities, np.asarray(pose, np.float32),
         np.asarray(crop_K, np.float32), side=side, mode=_depth_mode(config),

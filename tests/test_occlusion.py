@@ -271,5 +271,6 @@ def test_fruit_alone_renders_never_overflow_and_compile_once_per_size():
 
 def _clipped_camera(width: int):
     """fs.camera's 64 x 64 view with its image cut to `width` columns (principal point kept)."""
-    cam = fs.camera(64, 64)
-    return type(cam)(K=cam.K, cam_from_world=cam.cam_from_world, width=width, height=64)
+    import dataclasses
+
+    return dataclasses.replace(fs.camera(64, 64), width=width)
