@@ -170,10 +170,12 @@ class SetAbstraction(nn.Module):
         c0 = self.channels[0]
         position = nn.Dense(c0, use_bias=False)  # one kernel for points and centres.
         per_point = nn.Dense(c0)(feats) + position(xyz / self.radius)
-        h = nn.relu(_gather(per_point, nbr) - position(centers / self.radius)[:, :, None])
         d2 = jnp.sum((_gather(xyz, nbr) - centers[:, :, None]) ** 2, -1)
         keep = ((d2 <= self.radius**2) & _gather(valid, nbr)).at[..., 0].set(True)
-        h = jnp.max(jnp.where(keep[..., None], h, 0.0), axis=2)
+        # max_j relu(a_j - c) = relu(max_j a_j - c): pool before the centre term and the ReLU,
+        # so that only the gather and the max touch the [B, N, k, C] tensor.
+        pooled = jnp.max(jnp.where(keep[..., None], _gather(per_point, nbr), -jnp.inf), axis=2)
+        h = nn.relu(pooled - position(centers / self.radius))
         h = MLP(tuple(self.channels[1:]))(nn.LayerNorm()(h))
         return jnp.where(center_valid[..., None], h, 0.0)
 
@@ -191,13 +193,55 @@ class FeaturePropagation(nn.Module):
         d2 = jnp.sum((_gather(coarse_xyz, idx) - fine_xyz[:, :, None]) ** 2, -1)
         w = jnp.where(_gather(coarse_valid, idx), 1.0 / (d2 + 1e-4), 0.0)
         w = w / jnp.maximum(jnp.sum(w, -1, keepdims=True), 1e-9)
-        interp = jnp.sum(_gather(coarse_feats, idx) * w[..., None], axis=2)
+        near = _gather(coarse_feats, idx)  # [B, N, 3, C]
+        # A sum of three products, not jnp.sum over the axis: XLA's CPU backend turns that
+        # reduction into a slow dot under the members' vmap.
+        interp = sum(near[:, :, j] * w[:, :, j, None] for j in range(idx.shape[-1]))
         return MLP(self.channels)(jnp.concatenate([interp, fine_feats], axis=-1))
+
+
+def _same_padding(n: int, stride: int, k: int = 3) -> tuple[int, tuple[int, int]]:
+    """Output length and (low, high) padding of a 'SAME' convolution (XLA's rule)."""
+    out = -(-n // stride)
+    total = max((out - 1) * stride + k - n, 0)
+    return out, (total // 2, total - total // 2)
+
+
+class Conv3x3(nn.Module):
+    """3x3 convolution, 'SAME' padding, as one matmul over the 9 shifted views (im2col).
+
+    The parameters and the result are those of `nn.Conv(features, (3, 3), strides, 'SAME')`
+    (kernel [3, 3, Cin, Cout], bias [Cout]). Why not nn.Conv: the sweep vmaps the training step
+    over members, and XLA's CPU backend runs a member-batched conv as a grouped convolution
+    whose kernel gradient is slow; the im2col matmul batches cleanly (the 6-member image branch
+    step took 0.63 s as a grouped conv, 0.22 s this way; one member 0.030 s against 0.054 s)."""
+
+    features: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x):
+        """x: [..., H, W, Cin] -> [..., ceil(H / stride), ceil(W / stride), features]."""
+        cin = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, 3, cin, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        s = self.stride
+        ho, pad_h = _same_padding(x.shape[-3], s)
+        wo, pad_w = _same_padding(x.shape[-2], s)
+        xp = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [pad_h, pad_w, (0, 0)])
+        views = [
+            xp[..., i : i + (ho - 1) * s + 1 : s, j : j + (wo - 1) * s + 1 : s, :]
+            for i in range(3)
+            for j in range(3)
+        ]
+        patches = jnp.concatenate(views, axis=-1)  # [..., ho, wo, 9 Cin], (i, j, c) order.
+        return patches @ kernel.reshape(9 * cin, self.features) + bias
 
 
 class ImageBranch(nn.Module):
     """Small CNN: 3x3 conv -> GroupNorm -> ReLU per layer. [B, Hi, Wi, 3] -> [B, h, w, C] at
-    stride prod(strides)."""
+    stride prod(strides). Parameter names and shapes are those of nn.Conv layers (Conv_0, ...),
+    so pretrained weights of that structure load unchanged."""
 
     channels: tuple
     strides: tuple
@@ -206,8 +250,8 @@ class ImageBranch(nn.Module):
     @nn.compact
     def __call__(self, image):
         x = image - 0.5
-        for c, s in zip(self.channels, self.strides, strict=True):
-            x = nn.Conv(c, (3, 3), strides=(s, s), padding="SAME")(x)
+        for i, (c, s) in enumerate(zip(self.channels, self.strides, strict=True)):
+            x = Conv3x3(c, s, name=f"Conv_{i}")(x)
             x = nn.relu(nn.GroupNorm(num_groups=self.groups)(x))
         return x
 

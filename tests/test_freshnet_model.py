@@ -3,6 +3,7 @@ that the whole network (with the loss) overfits a tiny problem."""
 
 import dataclasses
 
+import flax.linen
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -97,6 +98,58 @@ def test_sample_image_matches_reference():
     np.testing.assert_allclose(got[3], fmap[4, 6], rtol=1e-6)  # border: clamped to the edge cell.
     np.testing.assert_array_equal(inside, [True, True, True, True, False])
     np.testing.assert_array_equal(got[4], 0.0)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("hw", [(8, 12), (7, 9)])
+def test_conv3x3_equals_flax_conv(stride, hw):
+    """The im2col convolution gives nn.Conv's output and gradients for the same parameters
+    (odd sizes exercise XLA's asymmetric 'SAME' padding at stride 2)."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, *hw, 3))
+    ours = model.Conv3x3(5, stride)
+    ref = flax.linen.Conv(5, (3, 3), strides=(stride, stride), padding="SAME")
+    params = ref.init(jax.random.PRNGKey(1), x)
+    params = jax.tree.map(lambda a: a + 0.1, params)  # a non-zero bias.
+    got, want = ours.apply(params, x), ref.apply(params, x)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+    def grads(net):
+        return jax.grad(lambda p, x: jnp.sum(jnp.sin(net.apply(p, x))), (0, 1))(params, x)
+
+    for a, b in zip(jax.tree.leaves(grads(ours)), jax.tree.leaves(grads(ref)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_set_abstraction_matches_reference():
+    """SetAbstraction against a loop over centres: relu(W f_j + P (p_j - c) / r + b) over the
+    kept neighbours (within the radius and valid; the nearest always), max pooled, then the
+    LayerNorm and MLP (applied here with the module's own parameters)."""
+    rng = np.random.default_rng(0)
+    P, N, k, C, r = 40, 6, 5, 4, 0.3
+    xyz = rng.uniform(-0.5, 0.5, (1, P, 3)).astype(np.float32)
+    feats = rng.normal(size=(1, P, C)).astype(np.float32)
+    valid = rng.uniform(size=(1, P)) > 0.2
+    centers = xyz[:, :N]
+    nbr = np.argsort(((xyz[0, None] - centers[0, :, None]) ** 2).sum(-1), axis=1)[None, :, :k]
+    sa = model.SetAbstraction(r, (8, 6))
+    args = (xyz, feats, valid, centers, np.ones((1, N), bool), nbr)
+    v = sa.init(jax.random.PRNGKey(0), *args)
+    got = np.asarray(sa.apply(v, *args))
+    p = v["params"]
+    w0, b0, wp = p["Dense_1"]["kernel"], p["Dense_1"]["bias"], p["Dense_0"]["kernel"]
+    pooled = np.zeros((N, 8), np.float32)
+    for n in range(N):
+        rows = []
+        for j, i in enumerate(nbr[0, n]):
+            near = ((xyz[0, i] - centers[0, n]) ** 2).sum() <= r**2 and valid[0, i]
+            if j == 0 or near:
+                pre = feats[0, i] @ w0 + b0 + ((xyz[0, i] - centers[0, n]) / r) @ wp
+                rows.append(np.maximum(pre, 0.0))
+        pooled[n] = np.max(rows, axis=0)
+    normed = flax.linen.LayerNorm().apply({"params": p["LayerNorm_0"]}, pooled)
+    want = model.MLP((6,)).apply({"params": p["MLP_0"]}, normed)
+    np.testing.assert_allclose(got[0], want, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.parametrize("fusion", ["concat", "add"])
