@@ -2,10 +2,11 @@
 `render(gaussians, camera)` over the package's pytrees.
 
 vmap `rasterization` over cameras for batches. Called outside jit/vmap, the intersection
-buffer is sized from the exact count (rounded up to one of 8 sizes per octave, so that
-recompiles are rare); under jit or vmap the count is not known at trace time, so the given
-`capacity` is used and `info["overflow"]` says whether it was too small (then re-run with
-`capacity >= info["num_intersections"]`; `render_with_capacity_retry` does this for you).
+buffer is sized from the exact count (rounded up to one of 2 sizes per octave, or a larger
+size already compiled for the same shapes, so that recompiles are rare); under jit or vmap
+the count is not known at trace time, so the given `capacity` is used and `info["overflow"]`
+says whether it was too small (then re-run with `capacity >= info["num_intersections"]`;
+`render_with_capacity_retry` does this for you).
 """
 
 from __future__ import annotations
@@ -43,6 +44,31 @@ def round_up_capacity(n: int, steps_per_octave: int = 4) -> int:
 # Eager calls that size the buffer themselves round up coarsely: a sequence of renders of
 # varying content (labelling thousands of views) then compiles a handful of sizes, not dozens.
 EAGER_STEPS_PER_OCTAVE = 2
+# ... and reuse a larger buffer already compiled for the same shapes when it is at most this
+# many times the count: a render's time hardly depends on the buffer (default orchard splat,
+# a 600 x 400 photo: 0.090 / 0.100 / 0.107 s with 1.3x / 2.5x / 5x the 103k intersections),
+# while each new size costs a compile (~4 s on the 2-core CPU).
+EAGER_REUSE_FACTOR = 4
+_EAGER_CAPACITIES: dict[tuple, set[int]] = {}
+
+
+def reuse_size(used: set[int], needed: int, factor: float, new_size) -> int:
+    """A static size for a program that needs `needed`: the smallest in `used` (sizes already
+    compiled) within [needed, factor x needed], else `new_size(needed)`, which joins `used`."""
+    fits = [c for c in used if needed <= c <= factor * max(needed, 1)]
+    if fits:
+        return min(fits)
+    size = int(new_size(needed))
+    used.add(size)
+    return size
+
+
+def _eager_capacity(shapes_and_static: tuple, needed: int) -> int:
+    """The buffer of an eager render needing `needed` entries (see EAGER_REUSE_FACTOR)."""
+    used = _EAGER_CAPACITIES.setdefault(shapes_and_static, set())
+    return reuse_size(
+        used, needed, EAGER_REUSE_FACTOR, lambda n: round_up_capacity(n, EAGER_STEPS_PER_OCTAVE)
+    )
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
@@ -180,14 +206,13 @@ def rasterization(
     )
     known = _concrete_int(needed)
     grown = False
+    shapes = (proj.means2d.shape, feats.shape, means2d_offset is None, tuple(static.items()))
     if capacity is None:
         capacity = (
-            default_capacity(means.shape[0])
-            if known is None
-            else round_up_capacity(known, EAGER_STEPS_PER_OCTAVE)
+            default_capacity(means.shape[0]) if known is None else _eager_capacity(shapes, known)
         )
     elif known is not None and known > capacity:
-        capacity, grown = round_up_capacity(known, EAGER_STEPS_PER_OCTAVE), True
+        capacity, grown = _eager_capacity(shapes, known), True
     render, alpha, bins = _composite(proj, feats, bg, means2d_offset, capacity=capacity, **static)
     info = dict(
         means2d=proj.means2d,

@@ -356,7 +356,11 @@ def _render_one(fg: FruitGaussians, K, pose, camera: Camera, config) -> Silhouet
     y1 = min(int(np.ceil((uv[:, 1] + reach).max())), camera.height)
     if x1 <= x0 or y1 <= y0:
         return None
-    side = _round_up(max(x1 - x0, y1 - y0), steps_per_octave=2, minimum=16)
+    # Sides are powers of 2: a build compiles ~5 of them (~3.5 s each on the 2-core CPU),
+    # where 2 steps an octave compiled ~10; a render of a few dozen Gaussians into a crop up to
+    # twice the fruit's size costs milliseconds. The side is a function of the crop alone (a
+    # crop's render depends on its size through the projection's frustum clamp).
+    side = _round_up(max(x1 - x0, y1 - y0), steps_per_octave=1, minimum=16)
     crop_K = crop_intrinsics(K, x0, y0)
     depth, alpha, overflow = _alone_render(
         fg.means, fg.quats, fg.scales, fg.opacities, np.asarray(pose, np.float32),

@@ -414,6 +414,31 @@ def test_eager_capacity_grows(scene):
     assert_image_close(render, expected_image(rgbd, ref_alpha, "RGB", None, diag), diag)
 
 
+def test_eager_render_reuses_a_larger_compiled_buffer():
+    """An eager render needing fewer intersections reuses the buffer compiled for a larger one
+    (within EAGER_REUSE_FACTOR) instead of compiling its own size, with the same image."""
+    smooth = make_smooth_scene()
+    copies = 13  # 624 image-covering Gaussians: ~12,500 intersections with 8 px tiles
+    args = [np.tile(np.asarray(smooth[k]), (copies,) + (1,) * (smooth[k].ndim - 1))
+            if k not in ("viewmat", "K") else smooth[k] for k in ARRAYS]  # fmt: skip
+    kw = dict(width=W, height=H, tile_size=8, render_mode="RGB+ED")  # shapes no other test uses
+    _, _, big = gsplat_jax.rasterization(*args, **kw)
+    opacities = args[3].copy()
+    opacities[: len(opacities) * 2 // 3] = 0.0  # invisible: no tile intersections
+    args[3] = opacities
+    _, _, probe = gsplat_jax.rasterization(*args, **kw, capacity=big["capacity"])
+    needed = int(probe["num_intersections"])
+    own = rendering.round_up_capacity(needed, rendering.EAGER_STEPS_PER_OCTAVE)
+    assert own < big["capacity"] <= rendering.EAGER_REUSE_FACTOR * needed  # a real reuse
+    compiled = rendering._composite._cache_size()
+    render, alpha, info = gsplat_jax.rasterization(*args, **kw)
+    assert info["capacity"] == big["capacity"] and not info["grown"]
+    assert rendering._composite._cache_size() == compiled  # nothing compiled
+    want, want_alpha, _ = gsplat_jax.rasterization(*args, **kw, capacity=own)
+    np.testing.assert_allclose(render, want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(alpha, want_alpha, rtol=1e-6, atol=1e-6)
+
+
 @functools.cache
 def _jitted_render():
     def fn(*args, capacity):
