@@ -46,29 +46,24 @@ def round_up_capacity(n: int, steps_per_octave: int = 4) -> int:
 EAGER_STEPS_PER_OCTAVE = 2
 # ... and reuse a larger buffer already compiled for the same shapes when it is at most this
 # many times the count: a render's time hardly depends on the buffer (default orchard splat,
-# a 600 x 400 photo: 0.090 / 0.100 / 0.107 s with 1.3x / 2.5x / 5x the 103k intersections),
+# a 600 x 400 photo: 0.090 / 0.100 / 0.107 s with 1.3x / 2.5x / 5x the 103k intersections,
+# timed with an ad-hoc script),
 # while each new size costs a compile (~4 s on the 2-core CPU).
 EAGER_REUSE_FACTOR = 4
 _EAGER_CAPACITIES: dict[tuple, set[int]] = {}
 
 
-def reuse_size(used: set[int], needed: int, factor: float, new_size) -> int:
-    """A static size for a program that needs `needed`: the smallest in `used` (sizes already
-    compiled) within [needed, factor x needed], else `new_size(needed)`, which joins `used`."""
-    fits = [c for c in used if needed <= c <= factor * max(needed, 1)]
+def _eager_capacity(shapes_and_static: tuple, needed: int) -> int:
+    """The buffer of an eager render needing `needed` entries: the smallest one already
+    compiled for the same shapes within EAGER_REUSE_FACTOR x `needed`, else a new rounded size
+    (remembered)."""
+    used = _EAGER_CAPACITIES.setdefault(shapes_and_static, set())
+    fits = [c for c in used if needed <= c <= EAGER_REUSE_FACTOR * max(needed, 1)]
     if fits:
         return min(fits)
-    size = int(new_size(needed))
-    used.add(size)
-    return size
-
-
-def _eager_capacity(shapes_and_static: tuple, needed: int) -> int:
-    """The buffer of an eager render needing `needed` entries (see EAGER_REUSE_FACTOR)."""
-    used = _EAGER_CAPACITIES.setdefault(shapes_and_static, set())
-    return reuse_size(
-        used, needed, EAGER_REUSE_FACTOR, lambda n: round_up_capacity(n, EAGER_STEPS_PER_OCTAVE)
-    )
+    capacity = round_up_capacity(needed, EAGER_STEPS_PER_OCTAVE)
+    used.add(capacity)
+    return capacity
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
