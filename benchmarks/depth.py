@@ -2,13 +2,13 @@ r"""Depth accuracy of a splat against the synthetic orchard's exact depth images
 
   python -m benchmarks.depth --orchard=ORCHARD_DIR --splat=SPLAT_PLY [--every=8]
 
-For every `--every`-th photo, renders the splat's expected depth ('ED') and median depth ('MD')
-from the photo's camera and prints, per mode, the error (rendered - exact, mm) on the pixels
-that the orchard's instance image marks as fruit (eroded by 2 px, away from the silhouette
-edges) and on all pixels nearer than 10 m where both the splat (alpha >= 0.5) and the exact
-depth see something: median, 10th and 90th percentiles, and the share within 10 mm. These
-depths are what the dataset build writes as depth images (`depth_mode`) and what the occlusion
-tests compare (`labels.depth_mode`).
+For every `--every`-th photo, renders the splat's expected depth ('ED'), median depth ('MD')
+and surface depth ('SD') from the photo's camera and prints, per mode, the error (rendered -
+exact, mm) on the pixels that the orchard's instance image marks as fruit (eroded by 2 px,
+away from the silhouette edges) and on all pixels nearer than 10 m where both the splat
+(alpha >= 0.5) and the exact depth see something: median, 10th and 90th percentiles, and the
+share within 10 mm. These depths are what the dataset build writes as depth images
+(`depth_mode`) and what the occlusion tests compare (`labels.depth_mode`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from gsplat_jax import rendering
 from gsplat_jax.io import colmap, ply
 from gsplat_jax.io import scene as scene_io
 
-MODES = ("ED", "MD")
+MODES = ("ED", "MD", "SD")
 
 
 def _read_png(path: pathlib.Path) -> np.ndarray:

@@ -163,3 +163,33 @@ def project(
         valid=valid,
         covars2d=jnp.stack([a, b, c], axis=-1),
     )
+
+
+def surface_terms(means, quats, scales, viewmat, K) -> jax.Array:
+    """Per-Gaussian terms of the surface depth (`gsplat_jax.rasterize`): [N, 3] (sigma_z, gx,
+    gy).
+
+    With A the inverse camera-frame covariance and d0 = mean_c / z_c its centre's ray
+    (z-normalised, so that a distance along it is a depth), sigma_z = (d0^T A d0)^(-1/2) is the
+    Gaussian's standard deviation along that ray in depth units, and (gx, gy) the gradient per
+    pixel of the depth of the ray's point of highest density, -z_c (A d0)_{x,y} / (d0^T A d0)
+    / (fx, fy): zero for a disc facing the camera, a tilted disc's plane otherwise.
+
+    Args:
+      means: [N, 3] world centres; quats: [N, 4] wxyz; scales: [N, 3] std devs.
+      viewmat: [4, 4] cam_from_world; K: [3, 3].
+    """
+    rot = viewmat[:3, :3]
+    means_c = means @ rot.T + viewmat[:3, 3]
+    z = means_c[:, 2]
+    safe_z = jnp.where(jnp.abs(z) > 1e-6, z, 1e-6)
+    d0 = means_c / safe_z[:, None]
+    rc = rot @ quat_to_rotmat(quats)  # [N, 3, 3] local -> camera
+    inv_s = 1.0 / jnp.maximum(scales, 1e-8)
+    v = jnp.einsum("nji,nj->ni", rc, d0) * inv_s  # S^-1 Rc^T d0
+    q = jnp.sum(v * v, axis=-1)
+    a_d0 = jnp.einsum("nij,nj->ni", rc, v * inv_s)  # Rc S^-2 Rc^T d0
+    sigma_z = jax.lax.rsqrt(q)
+    gx = -z * a_d0[:, 0] / (q * K[0, 0])
+    gy = -z * a_d0[:, 1] / (q * K[1, 1])
+    return jnp.stack([sigma_z, gx, gy], axis=-1)

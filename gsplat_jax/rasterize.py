@@ -14,6 +14,15 @@ feature of the Gaussian at which the pixel's transmittance first falls to 0.5 or
 it never does): with the depth as feature, the median depth. It is piecewise constant in the
 Gaussians' parameters and gets no gradient (its cotangent is dropped).
 
+Surface depth (`surface`, with a median channel holding the centres' depths): the median
+feature becomes the depth at which the pixel's ray enters the crossing Gaussian, seen as a
+solid of nested ellipsoidal shells: with T the transmittance before it, the shell where its
+alpha o exp(-m^2 / 2) equals a_need = 1 - 0.5 / T (the alpha that takes T to 0.5), i.e.
+z_c + g . (pixel - mean2d) - sigma_z sqrt(2 ln(o exp(-m^2 / 2) / a_need)), with per-Gaussian
+sigma_z (its standard deviation along its centre's ray, in depth units) and g (the depth
+gradient across its footprint, a tilted disc's plane; `rendering` computes both). A single
+opaque sphere-like Gaussian then reads as the sphere its silhouette shows, not as its centre.
+
 Backward: the same walk front to back recomputes each pixel's transmittance and, from the
 saved final colours, the colour still to come behind each Gaussian (gsplat's recurrence
 written front to back), so memory stays O(pixels + Gaussians), never O(pixels x Gaussians).
@@ -50,6 +59,7 @@ class _Tiling:
     unroll: int
     unroll_backward: int
     median_channel: int  # feature replaced by its value at the median crossing; -1 = none
+    surface: bool  # the median channel is the surface depth (needs the surface terms)
 
     @property
     def num_tiles(self) -> int:
@@ -143,7 +153,19 @@ def _loop_cond(start, end):
     return cond
 
 
-def _forward_group(tiles, params, feats, bins: TileBins, tiling: _Tiling):
+def _surface_depth(depth, surf, terms, T):
+    """Surface depth [G, P] of the Gaussians [G] at the pixels where they take T to 0.5.
+
+    depth: [G] centre depths; surf: [G, 3] (sigma_z, gx, gy); terms: `_alpha`'s; T: [G, P]
+    the transmittance before them.
+    """
+    a_need = jnp.maximum(1.0 - MEDIAN_T / T, 1e-12)
+    shell = jnp.sqrt(2.0 * jnp.maximum(jnp.log(jnp.maximum(terms["raw"], 1e-12) / a_need), 0.0))
+    plane = -(surf[:, 1:2] * terms["dx"] + surf[:, 2:3] * terms["dy"])  # dx = mean - pixel
+    return depth[:, None] + plane - surf[:, 0:1] * shell
+
+
+def _forward_group(tiles, params, feats, surf, bins: TileBins, tiling: _Tiling):
     """Composites a group of tiles [G], front to back. -> [G, P, D] accumulated features."""
     px, py, inside = _pixel_centres(tiles, tiling)
     start, end = _tile_range(bins, tiles)
@@ -161,7 +183,11 @@ def _forward_group(tiles, params, feats, bins: TileBins, tiling: _Tiling):
             acc = acc + w[..., None] * f[:, None, :]
             if c >= 0:
                 crossed = terms["incl"] & (T > MEDIAN_T) & (new_T <= MEDIAN_T)
-                med = jnp.where(crossed, f[:, None, c], med)
+                if tiling.surface:
+                    value = _surface_depth(f[:, c], surf[gid], terms, T)
+                else:
+                    value = f[:, None, c]
+                med = jnp.where(crossed, value, med)
             T, done = new_T, done | terms["stop"]
         return k + tiling.unroll, T, done, acc, med
 
@@ -241,13 +267,16 @@ def _from_tiles(tiles, tiling: _Tiling):
     return image[: tiling.height, : tiling.width]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _composite(params, feats, bins, tiling):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _composite(params, feats, surf, bins, tiling):
     groups = _tile_groups(bins, tiling)
     # Independent walks over interleaved groups (each gets long and short lists).
     walks = [groups[i::WALKS] for i in range(WALKS)]
     out = jnp.concatenate(
-        [jax.lax.map(lambda t: _forward_group(t, params, feats, bins, tiling), w) for w in walks]
+        [
+            jax.lax.map(lambda t: _forward_group(t, params, feats, surf, bins, tiling), w)
+            for w in walks
+        ]
     )
     groups = jnp.concatenate(walks)
     ts2, d = tiling.tile_size**2, feats.shape[1]
@@ -256,13 +285,13 @@ def _composite(params, feats, bins, tiling):
     return _from_tiles(tiles[:-1], tiling)
 
 
-def _composite_fwd(params, feats, bins, tiling):
-    out = _composite(params, feats, bins, tiling)
-    return out, (params, feats, bins, out)
+def _composite_fwd(params, feats, surf, bins, tiling):
+    out = _composite(params, feats, surf, bins, tiling)
+    return out, (params, feats, surf, bins, out)
 
 
 def _composite_bwd(tiling, residuals, g):
-    params, feats, bins, out = residuals
+    params, feats, surf, bins, out = residuals
     if tiling.median_channel >= 0:  # piecewise constant: no gradient
         g = g.at[..., tiling.median_channel].set(0.0)
     groups = _tile_groups(bins, tiling)
@@ -279,7 +308,7 @@ def _composite_bwd(tiling, residuals, g):
     grads = sum(jax.lax.scan(step, grads, groups[i::WALKS])[0] for i in range(WALKS))
     d_params, d_feats = grads[:, : params.shape[1]], grads[:, params.shape[1] :]
     d_bins = jax.tree.map(lambda x: None, bins)
-    return d_params, d_feats, d_bins
+    return d_params, d_feats, jnp.zeros_like(surf), d_bins
 
 
 _composite.defvjp(_composite_fwd, _composite_bwd)
@@ -300,6 +329,7 @@ def composite(
     unroll: int = 16,
     unroll_backward: int = 8,
     median_channel: int | None = None,
+    surface: jax.Array | None = None,
 ) -> jax.Array:
     """Alpha-composites features of depth-sorted 2D Gaussians: sum_i w_i f_i per pixel.
 
@@ -315,6 +345,8 @@ def composite(
         backward passes (the defaults are the fastest measured on CPU).
       median_channel: a feature index whose output is the median feature instead of the
         weighted sum (see the module docstring; not differentiable), or None.
+      surface: optional [N, 3] (sigma_z, gx, gy) per Gaussian: the median channel, which must
+        then hold the centres' depths, becomes the surface depth (module docstring).
 
     Returns:
       [height, width, D] composited features (no background).
@@ -327,9 +359,12 @@ def composite(
         raise ValueError(
             f"median_channel {median_channel} outside the {features.shape[1]} features"
         )
+    if surface is not None and c < 0:
+        raise ValueError("surface depth needs median_channel (the centres' depths)")
     tiling = _Tiling(
-        tile_size, tiles_x, tiles_y, width, height, tiles_per_step, unroll, unroll_backward, c
-    )
+        tile_size, tiles_x, tiles_y, width, height, tiles_per_step, unroll, unroll_backward, c,
+        surface is not None,
+    )  # fmt: skip
     cutoff = 0.5 * jax.lax.stop_gradient(extents) ** 2
     params = jnp.concatenate([means2d, conics, opacities[:, None], cutoff[:, None]], axis=1).astype(
         jnp.float32
@@ -338,4 +373,6 @@ def composite(
     params = jnp.concatenate([params, jnp.zeros((1, params.shape[1]), params.dtype)])
     feats = features.astype(jnp.float32)
     feats = jnp.concatenate([feats, jnp.zeros((1, feats.shape[1]), feats.dtype)])
-    return _composite(params, feats, bins, tiling)
+    surf = jnp.zeros((feats.shape[0] - 1, 3)) if surface is None else surface
+    surf = jnp.concatenate([surf.astype(jnp.float32), jnp.zeros((1, 3), jnp.float32)])
+    return _composite(params, feats, surf, bins, tiling)

@@ -20,7 +20,7 @@ from gsplat_jax import binning, projection, rasterize, sh
 from gsplat_jax.camera import Camera, camera_center
 from gsplat_jax.gaussians import Gaussians
 
-RENDER_MODES = ("RGB", "D", "ED", "MD", "RGB+D", "RGB+ED", "RGB+MD")
+RENDER_MODES = ("RGB", "D", "ED", "MD", "SD", "RGB+D", "RGB+ED", "RGB+MD", "RGB+SD")
 RASTERIZE_MODES = ("classic", "antialiased")
 _STATIC = (
     "width", "height", "sh_degree", "near_plane", "far_plane", "eps2d", "render_mode",
@@ -89,23 +89,28 @@ def _prepare(
         "D": [depth],
         "ED": [depth],
         "MD": [depth],
+        "SD": [depth],
         "RGB+D": [rgb, depth],
         "RGB+ED": [rgb, depth],
         "RGB+MD": [rgb, depth],
+        "RGB+SD": [rgb, depth],
     }
     feats = jnp.concatenate(parts[render_mode] + [jnp.ones_like(depth)], axis=1)
     n_color = rgb.shape[1] if render_mode.startswith("RGB") else 0
     bg = jnp.zeros((feats.shape[1] - 1,), feats.dtype)
     if backgrounds is not None and n_color:
         bg = bg.at[:n_color].set(jnp.broadcast_to(backgrounds, (n_color,)))
+    surface = None
+    if render_mode.endswith("SD"):
+        surface = projection.surface_terms(means, quats, scales, viewmat, K)
     needed = binning.count_intersections(proj.means2d, proj.radii, tile_size, width, height)
-    return proj, feats, bg, needed
+    return proj, feats, bg, surface, needed
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC + ("capacity",))
 def _composite(
-    proj, feats, bg, means2d_offset, *, width, height, sh_degree, near_plane, far_plane, eps2d,
-    render_mode, rasterize_mode, tile_size, tiles_per_step, capacity,
+    proj, feats, bg, surface, means2d_offset, *, width, height, sh_degree, near_plane,
+    far_plane, eps2d, render_mode, rasterize_mode, tile_size, tiles_per_step, capacity,
 ):  # fmt: skip
     """Binning and compositing; -> render [H, W, D], alpha [H, W, 1], bins."""
     del sh_degree, near_plane, far_plane, eps2d, rasterize_mode
@@ -118,7 +123,8 @@ def _composite(
     out = rasterize.composite(
         means2d, proj.conics, opac, proj.extents, feats, bins, width=width, height=height,
         tile_size=tile_size, tiles_per_step=tiles_per_step,
-        median_channel=feats.shape[1] - 2 if render_mode.endswith("MD") else None,
+        median_channel=feats.shape[1] - 2 if render_mode[-2:] in ("MD", "SD") else None,
+        surface=surface,
     )  # fmt: skip
     alpha = out[..., -1:]
     render = out[..., :-1] + (1.0 - alpha) * bg
@@ -170,7 +176,9 @@ def rasterization(
       near_plane, far_plane, eps2d: as in `projection.project`.
       render_mode: "RGB", "D" (sum w z), "ED" (D / alpha), "MD" (median depth: the depth of
         the Gaussian at which the transmittance falls to 0.5, 0 where alpha stays below 0.5;
-        not differentiable), "RGB+D", "RGB+ED", "RGB+MD".
+        not differentiable), "SD" (surface depth: where the ray enters that Gaussian seen
+        as a solid, `gsplat_jax.rasterize`; not differentiable), "RGB+D", "RGB+ED",
+        "RGB+MD", "RGB+SD".
       rasterize_mode: "classic" or "antialiased" (opacity compensation for eps2d).
       backgrounds: optional [D] colour added as (1 - alpha) * bg (colour channels only).
       tile_size: tile edge in pixels.
@@ -196,7 +204,7 @@ def rasterization(
         far_plane=far_plane, eps2d=eps2d, render_mode=render_mode,
         rasterize_mode=rasterize_mode, tile_size=tile_size, tiles_per_step=tiles_per_step,
     )  # fmt: skip
-    proj, feats, bg, needed = _prepare(
+    proj, feats, bg, surface, needed = _prepare(
         means, quats, scales, opacities, colors, viewmat, K, backgrounds, **static
     )
     known = _concrete_int(needed)
@@ -208,7 +216,9 @@ def rasterization(
         )
     elif known is not None and known > capacity:
         capacity, grown = _eager_capacity(shapes, known), True
-    render, alpha, bins = _composite(proj, feats, bg, means2d_offset, capacity=capacity, **static)
+    render, alpha, bins = _composite(
+        proj, feats, bg, surface, means2d_offset, capacity=capacity, **static
+    )
     info = dict(
         means2d=proj.means2d,
         conics=proj.conics,

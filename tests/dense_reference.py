@@ -33,20 +33,27 @@ def pixel_centres(width: int, height: int):
     return xs.reshape(-1), ys.reshape(-1)
 
 
-def composite_dense(means2d, conics, opacities, extents, valid, depths, features, width, height):
+def composite_dense(
+    means2d, conics, opacities, extents, valid, depths, features, width, height, surface=None
+):
     """Composites every valid Gaussian into every pixel, sequentially in depth order.
 
     Args:
       means2d: [N, 2]; conics: [N, 3] (a, b, c); opacities: [N]; extents: [N] cut-off in
         standard deviations; valid: [N] bool; depths: [N] sort keys; features: [N, D].
       width, height: image size.
+      surface: optional [N, 3] (sigma_z, gx, gy) of `projection.surface_terms`.
 
     Returns:
       features [H, W, D], alpha [H, W, 1] (= sum of weights), and a dict of diagnostics:
       stopped [H, W] bool (the pixel hit the 1e-4 stop), count [H, W] Gaussians composited,
       final_T [H, W], median [H, W] the depth of the Gaussian at which T fell to 0.5 or below
-      (0 where it never did).
+      (0 where it never did), surface [H, W] (with `surface`) that Gaussian's surface depth:
+      its centre depth + g . (pixel - mean2d) - sigma_z sqrt(2 ln(o exp(-sigma) / a_need)),
+      a_need = 1 - 0.5 / T the alpha that takes T to 0.5 (0 where T never falls to 0.5).
     """
+    if surface is None:
+        surface = jnp.zeros((depths.shape[0], 3))
     px, py = pixel_centres(width, height)
     order = jnp.argsort(jax.lax.stop_gradient(depths), stable=True)
 
@@ -62,11 +69,12 @@ def composite_dense(means2d, conics, opacities, extents, valid, depths, features
         valid[order],
         safe(features, 0.0)[order],
         jax.lax.stop_gradient(depths)[order],
+        safe(surface, 0.0)[order],
     )
 
     def step(carry, x):
-        T, done, acc, wsum, count, median = carry
-        m, (ca, cb, cc), o, cutoff, ok, f, z = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+        T, done, acc, wsum, count, median, surf_depth = carry
+        m, (ca, cb, cc), o, cutoff, ok, f, z, (sz, gx, gy) = x
         dx = m[0] - px
         dy = m[1] - py
         sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
@@ -76,13 +84,19 @@ def composite_dense(means2d, conics, opacities, extents, valid, depths, features
         stop = contrib & (next_T <= T_MIN)
         use = contrib & ~stop
         w = jnp.where(use, alpha * T, 0.0)
+        crossed = use & (T > 0.5) & (next_T <= 0.5)
+        a_need = jnp.maximum(1.0 - 0.5 / T, 1e-12)
+        raw = o * jnp.exp(-jnp.maximum(sigma, 0.0))
+        shell = jnp.sqrt(2.0 * jnp.maximum(jnp.log(jnp.maximum(raw, 1e-12) / a_need), 0.0))
+        here = z - (gx * dx + gy * dy) - sz * shell
         carry = (
             jnp.where(use, next_T, T),
             done | stop,
             acc + w[:, None] * f[None, :],
             wsum + w,
             count + use.astype(jnp.int32),
-            jnp.where(use & (T > 0.5) & (next_T <= 0.5), z, median),
+            jnp.where(crossed, z, median),
+            jnp.where(crossed, here, surf_depth),
         )
         return carry, None
 
@@ -94,13 +108,15 @@ def composite_dense(means2d, conics, opacities, extents, valid, depths, features
         jnp.zeros(n_pix),
         jnp.zeros(n_pix, jnp.int32),
         jnp.zeros(n_pix),
+        jnp.zeros(n_pix),
     )
-    (T, done, acc, wsum, count, median), _ = jax.lax.scan(step, init, xs)
+    (T, done, acc, wsum, count, median, surf_depth), _ = jax.lax.scan(step, init, xs)
     diag = dict(
         stopped=done.reshape(height, width),
         count=count.reshape(height, width),
         final_T=T.reshape(height, width),
         median=median.reshape(height, width),
+        surface=surf_depth.reshape(height, width),
     )
     return acc.reshape(height, width, -1), wsum.reshape(height, width, 1), diag
 
@@ -142,22 +158,25 @@ def render_reference(
     depth = proj.depths[:, None]
     if render_mode == "RGB":
         feats = rgb
-    elif render_mode in ("D", "ED", "MD"):
+    elif render_mode in ("D", "ED", "MD", "SD"):
         feats = depth
-    elif render_mode in ("RGB+D", "RGB+ED", "RGB+MD"):
+    elif render_mode in ("RGB+D", "RGB+ED", "RGB+MD", "RGB+SD"):
         feats = jnp.concatenate([rgb, depth], axis=1)
     else:
         raise ValueError(render_mode)
     means2d = proj.means2d if means2d_offset is None else proj.means2d + means2d_offset
+    surface = projection.surface_terms(means, quats, scales, viewmat, K)
     out, alpha, diag = composite_dense(
         means2d, proj.conics, proj.opacities, proj.extents, proj.valid, proj.depths, feats,
-        width, height,
+        width, height, surface,
     )  # fmt: skip
     n_color = rgb.shape[1] if render_mode.startswith("RGB") else 0
     if render_mode.endswith("ED"):
         out = out.at[..., -1:].set(out[..., -1:] / jnp.maximum(alpha, 1e-10))
     if render_mode.endswith("MD"):
         out = out.at[..., -1].set(diag["median"])
+    if render_mode.endswith("SD"):
+        out = out.at[..., -1].set(diag["surface"])
     if backgrounds is not None and n_color:
         bg = jnp.concatenate(
             [jnp.broadcast_to(backgrounds, (n_color,)), jnp.zeros(out.shape[-1] - n_color)]

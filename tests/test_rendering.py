@@ -163,10 +163,11 @@ def expected_image(rgbd, alpha, render_mode, backgrounds, diag):
     if backgrounds is not None:
         rgb = rgb + (1.0 - alpha) * backgrounds
     expected_depth = depth / jnp.maximum(alpha, 1e-10) if render_mode.endswith("ED") else depth
-    median = diag["median"][..., None]
-    parts = dict(RGB=[rgb], D=[depth], ED=[expected_depth], MD=[median])
+    median, surface = diag["median"][..., None], diag["surface"][..., None]
+    parts = dict(RGB=[rgb], D=[depth], ED=[expected_depth], MD=[median], SD=[surface])
     parts["RGB+D"] = parts["RGB+ED"] = [rgb, expected_depth]
     parts["RGB+MD"] = [rgb, median]
+    parts["RGB+SD"] = [rgb, surface]
     return jnp.concatenate(parts[render_mode], axis=-1)
 
 
@@ -240,6 +241,8 @@ FORWARD_CASES = [
     ("RGB+ED", "classic", True, False, 16),
     ("MD", "classic", False, False, 8),
     ("RGB+MD", "antialiased", True, True, 16),
+    ("SD", "classic", False, False, 16),
+    ("RGB+SD", "antialiased", True, True, 8),
 ]
 
 
@@ -252,7 +255,7 @@ def test_forward_matches_reference(scene, mode, rmode, with_bg, use_sh, tile_siz
         rasterize_mode=rmode, backgrounds=bg, tile_size=tile_size,
     )  # fmt: skip
     rgbd, ref_alpha, diag = _reference_fn(rmode, sh_degree)(*_args(scene, use_sh))
-    assert render.shape == (H, W, {"RGB": 3, "D": 1, "ED": 1, "MD": 1}.get(mode, 4))
+    assert render.shape == (H, W, {"RGB": 3, "D": 1, "ED": 1, "MD": 1, "SD": 1}.get(mode, 4))
     assert alpha.shape == (H, W, 1)
     assert_image_close(render, expected_image(rgbd, ref_alpha, mode, bg, diag), diag)
     assert_image_close(alpha, ref_alpha, diag)
@@ -523,9 +526,10 @@ def test_empty_scene_renders_background():
     np.testing.assert_allclose(render, jnp.broadcast_to(BACKGROUND, (H, W, 3)))
 
 
-def test_median_depth_has_no_gradient_and_leaves_the_others_unchanged(scene):
-    """RGB+MD: the median channel's cotangent is dropped; the colour and alpha gradients are
-    those of RGB+D (whose gradients are checked against the reference above)."""
+@pytest.mark.parametrize("mode", ["RGB+MD", "RGB+SD"])
+def test_median_depth_has_no_gradient_and_leaves_the_others_unchanged(scene, mode):
+    """RGB+MD, RGB+SD: the median channel's cotangent is dropped; the colour and alpha
+    gradients are those of RGB+D (whose gradients are checked against the reference above)."""
     cot = _random_cotangent()
 
     def loss(mode, with_depth):
@@ -542,7 +546,75 @@ def test_median_depth_has_no_gradient_and_leaves_the_others_unchanged(scene):
 
         return jax.grad(f, argnums=(0, 1, 2))(scene["means"], scene["opacities"], scene["colors"])
 
-    with_median = loss("RGB+MD", True)
+    with_median = loss(mode, True)
     without = loss("RGB+D", False)
     for a, b in zip(with_median, without, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def _ray_entry(means, quats, scales, opacities, viewmat, K, u, v):
+    """Float64 3D reference: depth [len(u)] where the rays of pixels (u, v) enter the
+    ellipsoid m^2 = 2 ln(2 o) of each lone Gaussian (its alpha-0.5 silhouette seen as a
+    solid), nan where they miss it. One Gaussian per pixel: arrays [P, ...]."""
+    means, quats, scales = (np.asarray(a, np.float64) for a in (means, quats, scales))
+    rot = np.asarray(viewmat, np.float64)[:3, :3]
+    mu = means @ rot.T + np.asarray(viewmat, np.float64)[:3, 3]
+    r = rot @ np.asarray(gsplat_jax.projection.quat_to_rotmat(jnp.asarray(quats)), np.float64)
+    inv_cov = r @ (np.eye(3) / scales[:, None, :] ** 2) @ np.swapaxes(r, -1, -2)
+    K = np.asarray(K, np.float64)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    q = np.einsum("pi,pij,pj->p", d, inv_cov, d)
+    b = np.einsum("pi,pij,pj->p", d, inv_cov, mu)
+    c = np.einsum("pi,pij,pj->p", mu, inv_cov, mu)
+    k2 = 2 * np.log(2 * np.asarray(opacities, np.float64))
+    # m(t)^2 = q t^2 - 2 b t + c = k2 at the entry (z-normalised rays: t is the depth).
+    disc = b * b - q * (c - k2)
+    return np.where(disc >= 0, (b - np.sqrt(np.maximum(disc, 0))) / q, np.nan)
+
+
+def test_surface_depth_of_a_lone_gaussian_is_where_its_ray_enters_the_solid():
+    """SD of single opaque Gaussians (a ball, flattened and tilted ones, a needle) against the
+    exact entry of each pixel's ray into the ellipsoid whose silhouette is the render's
+    alpha-0.5 outline (MD reads their centres' depth). The render's depth
+    plane is the first-order expansion of the ray's point of highest density about the
+    centre's ray, so it misses terms of order z |delta|^2, delta the pixel's offset from the
+    projected centre over f (1.6 mm at the outline of a 5 cm ball at 1.5 m, 1.9 mm for the
+    needle): within 0.2% of the size plus 3 z |delta|^2 at the pixels within 1 px of the
+    centre (which the plane's slope moves by millimetres), 4% over the outline."""
+    K = jnp.array([[300.0, 0, 48], [0, 300.0, 48], [0, 0, 1]])
+    viewmat = jnp.eye(4)
+    cases = [  # scales, rotation (axis-angle about y then x), opacity
+        ((0.05, 0.05, 0.05), (0.0, 0.0), 0.99),
+        ((0.08, 0.06, 0.01), (0.7, 0.3), 0.9),  # a tilted disc: its plane's slope
+        ((0.03, 0.03, 0.09), (0.5, -0.4), 0.95),  # a needle at an angle
+        ((0.06, 0.04, 0.03), (-1.1, 0.8), 0.7),
+    ]
+    for scales, (ay, ax), opacity in cases:
+        qy = np.array([np.cos(ay / 2), 0, np.sin(ay / 2), 0])
+        qx = np.array([np.cos(ax / 2), np.sin(ax / 2), 0, 0])
+        w1, v1, w2, v2 = qy[0], qy[1:], qx[0], qx[1:]
+        quat = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+        args = (
+            jnp.array([[0.02, -0.01, 1.5]]), jnp.asarray(quat[None], jnp.float32),
+            jnp.array([scales], jnp.float32), jnp.array([opacity], jnp.float32),
+        )  # fmt: skip
+        sd, alpha, info = gsplat_jax.rasterization(
+            *args, jnp.zeros((1, 1)), viewmat, K, width=96, height=96, render_mode="SD",
+            eps2d=1e-4,
+        )  # fmt: skip
+        md, _, _ = gsplat_jax.rasterization(
+            *args, jnp.zeros((1, 1)), viewmat, K, width=96, height=96, render_mode="MD",
+            eps2d=1e-4,
+        )  # fmt: skip
+        ys, xs = np.nonzero(np.asarray(alpha[..., 0]) > 0.6)  # inside the outline
+        u, v = xs + 0.5, ys + 0.5
+        rep = [np.repeat(np.asarray(a), len(u), axis=0) for a in args]
+        exact = _ray_entry(*rep, viewmat, K, u, v)
+        got = np.asarray(sd[..., 0])[ys, xs]
+        assert len(u) > 50 and np.all(np.isfinite(exact)), scales
+        err = np.abs(got - exact)
+        near = np.hypot(*(np.stack([u, v]) - np.asarray(info["means2d"]).T)) <= 1.0
+        bound = 0.002 * max(scales) + 3 * 1.5 * (1.0 / 300) ** 2  # 3 z |delta|^2 at 1 px
+        assert near.sum() >= 4 and np.all(err[near] <= bound), (scales, err[near].max())
+        assert np.all(err <= 0.04 * max(scales)), (scales, err.max())
+        np.testing.assert_allclose(np.asarray(md[..., 0])[ys, xs], 1.5)  # the centre's depth
