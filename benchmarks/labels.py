@@ -4,8 +4,9 @@ r"""Labelling speed and occlusion accuracy of the annotation pipeline (orchard.b
   python -m benchmarks.labels --orchard=ORCHARD_DIR --mesh-splat   # the near-perfect splat
 
 Prints labels per second with each occlusion method on the orchard's photos ('paper', 'ours'
-with the depth test on expected depths, 'paper/MD' and 'ours/MD' on median depths, 'ours/share'
-with the weight-share test), orbit views rendered (RGB + depth + labels) per second, and the
+with the depth test on expected depths, 'paper/MD' and 'ours/MD' on median depths, 'paper/SD'
+and 'ours/SD' on surface depths (--depth-modes), 'ours/share' with the weight-share test),
+orbit views rendered (RGB + depth + labels) per second, and the
 occlusion report of each against the orchard's exact truth (visibility.jsonl): mae, bias
 (percentage points) and the mean estimate on truly unoccluded fruits. The annotations are
 simulated on the splat's dense point cloud, as the dataset build does. With --mesh-splat the
@@ -51,7 +52,7 @@ def main() -> None:
     p.add_argument("--num-points", type=int, default=2_000_000)
     p.add_argument(
         "--depth-modes",
-        default="ED,MD",
+        default="ED,MD,SD",
         help="depths of the depth test to compare (labels.depth_mode)",
     )
     args = p.parse_args()

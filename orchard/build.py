@@ -64,13 +64,15 @@ def default_config() -> ml_collections.ConfigDict:
     c.original = True
     c.rendered = True
     c.orbit = views.default_config()
-    # Depth of the splat in every depth image and in the per-tree masking: 'MD', the median
-    # depth (where the transmittance falls to 0.5), or 'ED', the expected depth (alpha-weighted
-    # mean of the Gaussians' depths, which blends a fruit with what is behind its edges and its
-    # semi-transparent surface: on the default orchard's photos ED lies a median 39 mm behind
-    # the true fruit surface, p90 0.47 m; MD 21 mm, p90 33 mm; benchmarks/depth). The occlusion
-    # tests of the labels have their own setting, labels.depth_mode.
-    c.depth_mode = "MD"
+    # Depth of the splat in every depth image and in the per-tree masking: 'SD', the surface
+    # depth (where the ray enters the Gaussian at which the transmittance falls to 0.5, seen
+    # as a solid: gsplat_jax.rasterize), 'MD', the median depth (that Gaussian's centre), or
+    # 'ED', the expected depth (alpha-weighted mean of the centres' depths, which blends a
+    # fruit with what is behind its edges). On the default orchard's photos, rendered minus
+    # exact depth on fruit pixels (benchmarks/depth): SD median +9.4 mm (p10 -3.1, p90 +22.6;
+    # 48% within 10 mm), MD +21.7 (p90 +34.8; 8%), ED +37.9 (p90 +372). The occlusion tests
+    # of the labels have their own setting, labels.depth_mode.
+    c.depth_mode = "SD"
     return c
 
 
@@ -142,7 +144,7 @@ def _check_depth_mode(config) -> str:
 
 
 def _render_depth(gaussians, camera: Camera, mode: str):
-    """(depth [H, W] of render mode `mode` ('MD' or 'ED'), alpha [H, W]) of a splat."""
+    """(depth [H, W] of render mode `mode` ('SD', 'MD' or 'ED'), alpha [H, W]) of a splat."""
     depth, alpha, _ = rendering.render(gaussians, camera, render_mode=mode)
     return np.asarray(depth[..., 0], np.float32), np.asarray(alpha[..., 0], np.float32)
 

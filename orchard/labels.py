@@ -86,6 +86,21 @@ def _check_cloud(c: FruitCloud) -> None:
         raise ValueError(f"fruit {c.id}: gaussian_ids must be [{len(pts)}]")
 
 
+def _own_gaussians(splat: Gaussians, ids, center, points, factor: float) -> np.ndarray:
+    """The ids [G] (of a fruit's cloud) whose Gaussians are centred within `factor` x the
+    fruit's radius (the median distance of its points [P, 3] from its centre [3]) of its
+    centre; all of them if none is. A leaf or branch Gaussian that lent the cloud a few points
+    near the fruit's surface is not the fruit's: rendered alone it widens the silhouette over
+    the leaves in front (on the default orchard's splat, a median of 16 Gaussians a fruit, 5 of
+    them such, made truly unoccluded fruits read 16.7% occluded; 7.2% without them, README)."""
+    if not len(ids):
+        return ids
+    radius = np.median(np.linalg.norm(points - center, axis=-1))
+    dist = np.linalg.norm(np.asarray(splat.means)[ids] - center, axis=-1)
+    near = dist <= factor * radius
+    return ids[near] if near.any() else ids
+
+
 def prepare_fruits(
     clouds: list[FruitCloud], splat: Gaussians | None = None, boxes=None, config=None
 ) -> Fruits:
@@ -95,7 +110,7 @@ def prepare_fruits(
       clouds: the 3D annotations.
       splat: the full splat; needed for the 'ours' occlusion method (each fruit's Gaussians:
         its cloud's gaussian_ids, or for clouds without ids the Gaussians centred within
-        `config.neighbour_radius_m` of its points).
+        `config.neighbour_radius_m` of its points; of those, the ones `_own_gaussians` keeps).
       boxes: optional F tuples (center [3], size [3], rotation [3, 3], axis [3]) of world boxes;
         default `orchard.annotations.fruit_box(points, calyx)`.
       config: `occlusion.default_config()` (default if None).
@@ -135,7 +150,8 @@ def prepare_fruits(
 
                     tree = cKDTree(np.asarray(splat.means))
                 ids = occlusion.neighbour_ids(tree, c.points, config.neighbour_radius_m)
-            id_sets.append(ids)
+            id_sets.append(_own_gaussians(splat, ids, centers[len(id_sets)], points[len(id_sets)],
+                                          config.own_radius_factor))  # fmt: skip
         # One padded size for all fruits: the fruit-alone renders compile once per crop size.
         cap = occlusion.padded_count(max((len(i) for i in id_sets), default=0))
         fruit_gs = [occlusion.fruit_gaussians(splat, i, cap) if len(i) else None for i in id_sets]

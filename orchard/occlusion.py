@@ -2,8 +2,9 @@
 space"), two methods, and their report against a known truth.
 
 Both methods compare a depth image of the fruit alone with the depth of the full splat,
-rendered once per image (`scene_depth`; expected depth 'ED', or median depth 'MD' with
-`depth_mode`): a fruit pixel is occluded where the fruit
+rendered once per image (`scene_depth`; with `depth_mode` the expected depth 'ED', the
+median depth 'MD', or the surface depth 'SD' of `gsplat_jax.rasterize`, where the ray enters
+the Gaussian at which the transmittance falls to 0.5): a fruit pixel is occluded where the fruit
 lies more than `depth_tolerance_m` (15 mm in the paper) behind the full splat. o = s_O / s_T
 with s_T the fruit pixels inside the image and s_O the occluded ones.
 
@@ -12,7 +13,8 @@ with s_T the fruit pixels inside the image and s_O the occluded ones.
            the cloud let points of the back show through; the splat is 5-8 cm nearer there, so
            fully visible fruits read as partly occluded (~13-16% in the paper).
   'ours'   The fruit's own Gaussians (those its cloud was sampled from, or for imported clouds
-           those centred within `neighbour_radius_m` of its points) are rendered alone with the
+           those centred within `neighbour_radius_m` of its points; of those, the ones centred
+           within `own_radius_factor` x its radius of its centre) are rendered alone with the
            splatter into a crop around the fruit: alpha > `alpha_threshold` is the silhouette
            s_T (a closed surface, no holes). `visibility='depth'` (default): the paper's 15 mm
            test on the alone-render's expected depth. `visibility='share'`: occluded where the
@@ -67,19 +69,23 @@ def default_config() -> ml_collections.ConfigDict:
     c.visibility = "depth"  # 'ours': 'depth' (15 mm test) or 'share' (weight in the full render)
     c.min_share = 0.5  # 'ours', 'share': visible where w_full >= min_share * alpha_alone
     c.neighbour_radius_m = 0.003  # 'ours', clouds without gaussian_ids
+    # 'ours': of those Gaussians, a fruit's own are centred within this factor of its radius
+    # (median distance of its points from its centre) of its centre (orchard.labels).
+    c.own_radius_factor = 1.25  # > 1: a well-fitted splat has its Gaussians on the surface
     c.scene_min_alpha = 0.05  # full splat: pixels below this alpha have no depth (inf)
     c.crop_margin_px = 2  # 'ours': added around the Gaussians' 2-sigma extent
     c.max_margin_px = 48  # 'ours': cap of that extent (guards against huge Gaussians)
     c.near_m = 0.01
-    # Depth of the depth test, in both renders: 'MD' median depth (where the transmittance
-    # falls to 0.5; none where the alpha stays below 0.5) or 'ED' expected depth. On the
-    # default orchard's trained splat (benchmarks/labels, 10 photos, 530 labels) MD takes the
-    # mae of 'ours' from 12.9 to 9.3 points and of 'paper' from 12.6 to 7.2.
-    c.depth_mode = "MD"
+    # Depth of the depth test, in both renders: 'SD' surface depth, 'MD' median depth (none
+    # where the alpha stays below 0.5 in either) or 'ED' expected depth. On all 4,700 photo
+    # labels of the default orchard's build, 'ours' (with own_radius_factor) reads mae 7.6
+    # points, 7.3% on unoccluded fruits with SD; on 10 photos (benchmarks/labels, 522
+    # labels) SD 7.1 / 7.2%, MD 7.2 / 6.1%, ED 11.0 / 3.8% (ED underestimates: bias -3.6).
+    c.depth_mode = "SD"
     return c
 
 
-DEPTH_MODES = ("ED", "MD")
+DEPTH_MODES = ("ED", "MD", "SD")
 
 
 def check_depth_mode(mode: str, name: str) -> str:

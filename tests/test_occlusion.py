@@ -117,12 +117,13 @@ def test_fruit_half_behind_a_plane_reads_half_occluded(half, method, visibility,
         config.visibility = "depth"
         depth_test = labels.image_labels(fruits, cam, scene, config)
         assert depth_test.occlusion[0] == pytest.approx(0.575, abs=0.02)
-        # On median depths the fringe is not in front (the plane is where its alpha passes
-        # 0.5): the depth test then agrees with 'share'.
-        config.depth_mode = "MD"
-        md_scene = occlusion.scene_depth(g, cam, config, fruits.owner)
-        md_test = labels.image_labels(fruits, cam, md_scene, config)
-        assert md_test.occlusion[0] == pytest.approx(hidden[sil.mask].mean(), abs=0.01)
+        # On median (and surface) depths the fringe is not in front (the plane is where its
+        # alpha passes 0.5): the depth test then agrees with 'share'.
+        for mode in ("MD", "SD"):
+            config.depth_mode = mode
+            md_scene = occlusion.scene_depth(g, cam, config, fruits.owner)
+            md_test = labels.image_labels(fruits, cam, md_scene, config)
+            assert md_test.occlusion[0] == pytest.approx(hidden[sil.mask].mean(), abs=0.01)
     else:
         assert lab.occlusion[0] == pytest.approx(0.575, abs=0.02)
     # The calyx, on the visible right half, tilted towards the camera.
@@ -153,6 +154,37 @@ def test_unoccluded_fruit_reads_visible_with_ours_but_not_with_a_holey_cloud():
         occ_ours, px, _, _ = occlusion.rates(sil, scene, ours, index=[0])
         assert occ_ours[0] < 0.01
         assert px[0] == pytest.approx(np.pi * 24**2, rel=0.12)
+
+
+def test_gaussians_that_lent_the_cloud_a_few_points_from_elsewhere_are_not_the_fruits(half):
+    """A cloud drawn from the fruit's Gaussians and from 40 of the plane's over its left half
+    (a leaf 10-11 cm from the fruit's centre): the plane's are dropped (own_radius_factor), so
+    the labels are those of the clean cloud; kept, they are rendered as the fruit and the rate
+    moves (0.55 -> 0.65)."""
+    g, fruit_ids, plane_ids, scene = half
+    cam = fs.camera()
+    config = _config("ours", visibility="share", depth_mode="ED")
+    box = (np.asarray(CENTER), np.full(3, 2 * RADIUS), np.eye(3), np.asarray([1.0, 0, 0]))
+    pm = np.asarray(g.means)[plane_ids]
+    near = plane_ids[(pm[:, 0] > -0.04) & (np.abs(pm[:, 1]) < 0.05)]  # over the fruit's left
+    ids = np.concatenate([np.repeat(fruit_ids, 2), near[::4][:40]])
+    assert len(np.unique(ids)) == len(fruit_ids) + 40
+    cloud = fs.cloud(3, CENTER, RADIUS, len(ids), (0.6, 0, -0.8), ids)
+    clean = fs.cloud(
+        3, CENTER, RADIUS, len(ids), (0.6, 0, -0.8), np.repeat(fruit_ids, 3)[: len(ids)]
+    )
+    results = {}
+    for name, c, factor in [("mixed", cloud, 1.25), ("clean", clean, 1.25), ("kept", cloud, 1e9)]:
+        config.own_radius_factor = factor
+        fruits = labels.prepare_fruits([c], g, [box], config)
+        results[name] = (fruits.owner, labels.image_labels(fruits, cam, scene, config))
+    np.testing.assert_array_equal(np.nonzero(results["mixed"][0] == 0)[0], fruit_ids)
+    for field in ("occlusion", "fruit_px", "bbox2d"):
+        np.testing.assert_array_equal(
+            getattr(results["mixed"][1], field), getattr(results["clean"][1], field)
+        )
+    assert (results["kept"][0] == 0).sum() == len(fruit_ids) + 40
+    assert abs(results["kept"][1].occlusion[0] - results["clean"][1].occlusion[0]) > 0.05
 
 
 def test_neighbours_recover_the_fruits_gaussians_of_an_imported_cloud():
