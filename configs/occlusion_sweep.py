@@ -73,6 +73,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.test_limits = TEST_LIMITS
     c.seeds = (0,)
     if variant == "smoke":
-        c.train_limits = (1.0, 0.55)
+        # The smoke's 60-step splat reads its few training fruits 63-88% occluded: a lower
+        # limit would leave a member without labels (refused before training).
+        c.train_limits = (1.0, 0.75)
         c.test_limits = (1.0, 0.85, 0.5)
     return c
