@@ -308,7 +308,8 @@ def _composite_bwd(tiling, residuals, g):
     grads = sum(jax.lax.scan(step, grads, groups[i::WALKS])[0] for i in range(WALKS))
     d_params, d_feats = grads[:, : params.shape[1]], grads[:, params.shape[1] :]
     d_bins = jax.tree.map(lambda x: None, bins)
-    return d_params, d_feats, jnp.zeros_like(surf), d_bins
+    d_surf = None if surf is None else jnp.zeros_like(surf)
+    return d_params, d_feats, d_surf, d_bins
 
 
 _composite.defvjp(_composite_fwd, _composite_bwd)
@@ -373,6 +374,7 @@ def composite(
     params = jnp.concatenate([params, jnp.zeros((1, params.shape[1]), params.dtype)])
     feats = features.astype(jnp.float32)
     feats = jnp.concatenate([feats, jnp.zeros((1, feats.shape[1]), feats.dtype)])
-    surf = jnp.zeros((feats.shape[0] - 1, 3)) if surface is None else surface
-    surf = jnp.concatenate([surf.astype(jnp.float32), jnp.zeros((1, 3), jnp.float32)])
+    surf = None  # None: nothing carried through the VJP when there is no surface depth
+    if surface is not None:
+        surf = jnp.concatenate([surface.astype(jnp.float32), jnp.zeros((1, 3), jnp.float32)])
     return _composite(params, feats, surf, bins, tiling)

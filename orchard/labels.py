@@ -86,8 +86,9 @@ def _check_cloud(c: FruitCloud) -> None:
         raise ValueError(f"fruit {c.id}: gaussian_ids must be [{len(pts)}]")
 
 
-def _own_gaussians(splat: Gaussians, ids, center, points, factor: float) -> np.ndarray:
-    """The ids [G] (of a fruit's cloud) whose Gaussians are centred within `factor` x the
+def _own_gaussians(means: np.ndarray, ids, center, points, factor: float) -> np.ndarray:
+    """The ids [G] (of a fruit's cloud) whose Gaussians (centres: the splat's means [N, 3])
+    are centred within `factor` x the
     fruit's radius (the median distance of its points [P, 3] from its centre [3]) of its
     centre; all of them if none is. A leaf or branch Gaussian that lent the cloud a few points
     near the fruit's surface is not the fruit's: rendered alone it widens the silhouette over
@@ -96,7 +97,7 @@ def _own_gaussians(splat: Gaussians, ids, center, points, factor: float) -> np.n
     if not len(ids):
         return ids
     radius = np.median(np.linalg.norm(points - center, axis=-1))
-    dist = np.linalg.norm(np.asarray(splat.means)[ids] - center, axis=-1)
+    dist = np.linalg.norm(means[ids] - center, axis=-1)
     near = dist <= factor * radius
     return ids[near] if near.any() else ids
 
@@ -138,8 +139,9 @@ def prepare_fruits(
     fruit_gs = owner = None
     if splat is not None:
         tree = None
+        means = np.asarray(splat.means)
         id_sets = []
-        for c in clouds:
+        for f, c in enumerate(clouds):
             ids = np.zeros(0, np.int64)
             if c.gaussian_ids is not None:
                 ids = np.asarray(c.gaussian_ids, np.int64)
@@ -148,10 +150,11 @@ def prepare_fruits(
                 if tree is None:
                     from scipy.spatial import cKDTree
 
-                    tree = cKDTree(np.asarray(splat.means))
+                    tree = cKDTree(means)
                 ids = occlusion.neighbour_ids(tree, c.points, config.neighbour_radius_m)
-            id_sets.append(_own_gaussians(splat, ids, centers[len(id_sets)], points[len(id_sets)],
-                                          config.own_radius_factor))  # fmt: skip
+            id_sets.append(
+                _own_gaussians(means, ids, centers[f], points[f], config.own_radius_factor)
+            )
         # One padded size for all fruits: the fruit-alone renders compile once per crop size.
         cap = occlusion.padded_count(max((len(i) for i in id_sets), default=0))
         fruit_gs = [occlusion.fruit_gaussians(splat, i, cap) if len(i) else None for i in id_sets]
