@@ -77,8 +77,8 @@ def test_build_on_the_mesh_splat(smoke_orchard, tmp_path):
             s = ds.samples[0]
             img, depth = ds.image(s), ds.depth(s)
             assert np.all(img[depth == 0] == 0)  # masked pixels are black and have no depth
-            # On the fruits (away from their edges) the median depth of the near-perfect mesh
-            # splat is the true surface's.
+            # On the fruits (away from their edges) the depth of the near-perfect mesh splat
+            # is the true surface's.
             errors = []
             for s in ds.samples:
                 stem, depth = pathlib.Path(s.origin).stem, ds.depth(s)
@@ -92,7 +92,8 @@ def test_build_on_the_mesh_splat(smoke_orchard, tmp_path):
             assert np.median(errors) < 0.005
         else:  # an orbit view's image and depth are its tree splat's render (one pass)
             s = ds.samples[0]
-            out, alpha = _tree_render(smoke_orchard, tmp_path / "splat.ply", s)
+            mode = _config(smoke_orchard).depth_mode  # what the build writes
+            out, alpha = _tree_render(smoke_orchard, tmp_path / "splat.ply", s, mode)
             colour = np.clip(np.round(out[..., :3] * 255.0), 0, 255)
             assert np.abs(ds.image(s).astype(float) - colour).max() <= 1
             depth = np.where(alpha >= 0.5, out[..., 3], 0.0)
@@ -104,8 +105,9 @@ def test_build_on_the_mesh_splat(smoke_orchard, tmp_path):
     assert (tmp_path / "b" / "annotations3d" / "annotations3d.json").exists()
 
 
-def _tree_render(scene, splat_ply, sample):
-    """(RGB+MD render [H, W, 4], alpha [H, W]) of the sample's tree splat at its camera."""
+def _tree_render(scene, splat_ply, sample, depth_mode):
+    """(RGB+`depth_mode` render [H, W, 4], alpha [H, W]) of the sample's tree splat at its
+    camera."""
     import jax.numpy as jnp
 
     from gsplat_jax import rendering
@@ -118,5 +120,5 @@ def _tree_render(scene, splat_ply, sample):
         jnp.asarray(sample.K, jnp.float32), jnp.asarray(sample.cam_from_world, jnp.float32),
         sample.width, sample.height,
     )  # fmt: skip
-    out, alpha, _ = rendering.render(gs, cam, render_mode="RGB+MD")
+    out, alpha, _ = rendering.render(gs, cam, render_mode="RGB+" + depth_mode)
     return np.asarray(out), np.asarray(alpha[..., 0])
