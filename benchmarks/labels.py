@@ -3,12 +3,15 @@ r"""Labelling speed and occlusion accuracy of the annotation pipeline (orchard.b
   python -m benchmarks.labels --orchard=ORCHARD_DIR --splat=SPLAT_PLY [--photos=20] [--views=20]
   python -m benchmarks.labels --orchard=ORCHARD_DIR --mesh-splat   # the near-perfect splat
 
-Prints labels per second with each occlusion method on the orchard's photos ('paper', 'ours'
-with the depth test on expected depths, 'paper/MD' and 'ours/MD' on median depths, 'paper/SD'
-and 'ours/SD' on surface depths (--depth-modes), 'ours/share' with the weight-share test),
+Prints labels per second with each occlusion method on the orchard's photos ('paper'; 'ours'
+with the ellipsoid silhouette and 'ours/gaussians' with the fruit's own Gaussians, each with the
+depth test on expected, median and surface depths: suffixes '', '/MD', '/SD' (--depth-modes);
+'ours/gaussians/share' with the weight-share test),
 orbit views rendered (RGB + depth + labels) per second, and the
 occlusion report of each against the orchard's exact truth (visibility.jsonl): mae, bias
-(percentage points) and the mean estimate on truly unoccluded fruits. The annotations are
+(percentage points) and the mean estimate on truly unoccluded fruits; and 'truth-silhouette',
+the floor the splat sets: the true fruit meshes' silhouettes and depths in the same depth test
+on the same labels. The annotations are
 simulated on the splat's dense point cloud, as the dataset build does. With --mesh-splat the
 splat is built from the orchard's meshes (orchard.mesh_splat), which isolates the labelling
 from the reconstruction's errors.
@@ -33,13 +36,40 @@ from orchard import annotations as ann
 from orchard import build, labels, occlusion, tree_splats, views
 
 
-def _mesh_splat(orchard_dir: pathlib.Path):
-    from orchard import mesh_splat, synthetic_world
+def _world(orchard_dir: pathlib.Path):
+    """The synthetic orchard's world and render config, rebuilt from its orchard.json."""
+    from orchard import synthetic_world
 
     doc = json.loads((orchard_dir / "orchard.json").read_text())
     config = ml_collections.ConfigDict(doc["config"])
-    world = synthetic_world.build_world(config)
-    return mesh_splat.mesh_to_gaussians(world, config.render)
+    return synthetic_world.build_world(config), config.render
+
+
+def _mesh_splat(orchard_dir: pathlib.Path):
+    from orchard import mesh_splat
+
+    return mesh_splat.mesh_to_gaussians(*_world(orchard_dir))
+
+
+def _truth_silhouettes(orchard_dir, splat, names, cams, keys, config) -> dict:
+    """The floor the splat sets: the true fruit meshes' silhouettes and exact depths in the
+    same depth test against the splat's render, on the labels `keys` {(image, fruit id)}."""
+    from orchard import synthetic_render
+
+    renderer = synthetic_render.Renderer(*_world(orchard_dir))
+    truth = build.read_truth(orchard_dir)
+    est, tru = [], []
+    for name, cam in zip(names, cams, strict=True):
+        fids = sorted(fid for n, fid in keys if n == name)
+        sils = []
+        for fid in fids:
+            res = renderer.fruit_depth(fid, cam.K, cam.cam_from_world, cam.width, cam.height)
+            (x0, y0, _, _), depth = res
+            sils.append(occlusion.Silhouette(x0, y0, np.isfinite(depth), depth))
+        occ, *_ = occlusion.rates(sils, occlusion.scene_depth(splat, cam, config), config)
+        est += occ.tolist()
+        tru += [truth[(name, fid)] for fid in fids]
+    return occlusion.occlusion_report(np.asarray(est), np.asarray(tru))
 
 
 def main() -> None:
@@ -82,16 +112,25 @@ def main() -> None:
 
     results = {}
     modes = args.depth_modes.split(",")
-    variants = [(m, "depth", d) for d in modes for m in occlusion.METHODS]
-    variants += [("ours", "share", "ED")]
-    for method, visibility, depth_mode in variants:
+    variants = [
+        (m, sil, "depth", d)
+        for d in modes
+        for m, sil in [("paper", "ellipsoid"), ("ours", "ellipsoid"), ("ours", "gaussians")]
+    ]
+    variants += [("ours", "gaussians", "share", "ED")]
+    labelled = set()  # (image, fruit id) of the default labels with a truth
+    for method, silhouette, visibility, depth_mode in variants:
         cfg = ml_collections.ConfigDict(config.labels.to_dict())
-        cfg.method, cfg.visibility, cfg.depth_mode = method, visibility, depth_mode
-        variant = method if visibility == "depth" else f"{method}/{visibility}"
+        cfg.method, cfg.silhouette = method, silhouette
+        cfg.visibility, cfg.depth_mode = visibility, depth_mode
+        variant = method + ("/gaussians" if method == "ours" and silhouette == "gaussians" else "")
+        variant += "" if visibility == "depth" else f"/{visibility}"
         variant += "" if depth_mode == "ED" else f"/{depth_mode}"
         labels.image_labels(
             fruits, cams[0], occlusion.scene_depth(splat, cams[0], cfg, fruits.owner), cfg
         )  # warm-up
+        keys = ("method", "silhouette", "visibility", "depth_mode")
+        is_default = all(cfg[k] == config.labels[k] for k in keys)
         est, tru, count, t0 = [], [], 0, time.perf_counter()
         for name, cam in zip(names, cams, strict=True):
             sd = occlusion.scene_depth(splat, cam, cfg, fruits.owner)
@@ -101,14 +140,20 @@ def main() -> None:
                 if (name, fid) in truth:
                     est.append(occ)
                     tru.append(truth[(name, fid)])
+                    if is_default:
+                        labelled.add((name, fid))
         seconds = time.perf_counter() - t0
         report = occlusion.occlusion_report(np.asarray(est), np.asarray(tru))
         results[variant] = report
-        print(f"{variant:10s}: {count} labels on {len(cams)} photos in {seconds:.1f} s "
+        print(f"{variant:22s}: {count} labels on {len(cams)} photos in {seconds:.1f} s "
               f"({count / seconds:.1f} labels/s, {seconds / len(cams):.2f} s/photo); "
-              f"mae {report['mae']:.2f}, bias {report['bias']:+.2f}, mean on unoccluded "
-              f"{report['mean_on_unoccluded']:.2f}% (n={report['n_labels']}, "
-              f"{report['n_unoccluded']} unoccluded)")  # fmt: skip
+              f"{_summary(report)}")  # fmt: skip
+    if labelled:
+        variant = f"truth-silhouette/{config.labels.depth_mode}"
+        results[variant] = _truth_silhouettes(
+            orchard_dir, splat, names, cams, labelled, config.labels
+        )
+        print(f"{variant:22s}: the true meshes' silhouettes; {_summary(results[variant])}")
 
     tree = trees[0]
     gs = tree_splats.tree_gaussians(splat, tree, keep_capacity=True)
@@ -127,6 +172,12 @@ def main() -> None:
     print(f"orbit views: {len(poses) - 1} views of {width}x{height} in {seconds:.1f} s "
           f"({(len(poses) - 1) / seconds:.2f} views/s with labels)")  # fmt: skip
     print(json.dumps(results, indent=1))
+
+
+def _summary(report: dict) -> str:
+    return (f"mae {report['mae']:.2f}, bias {report['bias']:+.2f}, mean on unoccluded "
+            f"{report['mean_on_unoccluded']:.2f}% (n={report['n_labels']}, "
+            f"{report['n_unoccluded']} unoccluded)")  # fmt: skip
 
 
 if __name__ == "__main__":

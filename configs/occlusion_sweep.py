@@ -55,9 +55,11 @@ def common(variant: str) -> ml_collections.ConfigDict:
     elif variant == "smoke":
         c.scene.orchard.world.num_trees = 3  # a train, a val and a test tree
         s = c.splat
-        s.max_steps, s.cap_max = 60, 20_000
-        s.mcmc.update(refine_start_steps=20, refine_every_steps=20, refine_stop_steps=50)
-        s.log_every_steps, s.checkpoint_every_steps = 20, 60
+        # 300 steps (~50 s more than 60 on the 2-core CPU, 14.6 dB): at 60 (8.9 dB) the fruits
+        # are lost in the blobs and every training label of the smoke reads over 90% occluded.
+        s.max_steps, s.cap_max = 300, 20_000
+        s.mcmc.update(refine_start_steps=20, refine_every_steps=20, refine_stop_steps=250)
+        s.log_every_steps, s.checkpoint_every_steps = 50, 300
         c.bootstrap.n_resamples = 100
     return c
 
@@ -73,8 +75,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.test_limits = TEST_LIMITS
     c.seeds = (0,)
     if variant == "smoke":
-        # The smoke's 60-step splat reads its few training fruits 63-88% occluded: a lower
-        # limit would leave a member without labels (refused before training).
+        # The smoke's splat reads most of its few training fruits over 70% occluded: a lower
+        # limit would leave a member with next to no labels (none: refused before training).
         c.train_limits = (1.0, 0.75)
         c.test_limits = (1.0, 0.85, 0.5)
     return c

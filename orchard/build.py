@@ -270,6 +270,7 @@ def build_datasets(config, out) -> dict:
     """Runs the whole build into `out` (see the module docstring); returns the build summary."""
     _check_depth_mode(config)  # both depth settings before any work
     occlusion.check_depth_mode(config.labels.depth_mode, "labels.depth_mode")
+    occlusion.check_silhouette(config.labels)  # the report computes 'ours' whatever the method
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scene_dir = pathlib.Path(config.orchard)

@@ -3,18 +3,19 @@ image space").
 
 `prepare_fruits` does the per-fruit work once per scene: the world-frame 3D box of every fruit
 (`orchard.annotations.fruit_box`: sphere-fit centre, axis towards the calyx) and, for the 'ours'
-occlusion method, the fruit's own Gaussians. `image_labels` then projects all fruits into one
-camera:
+occlusion method with `silhouette='gaussians'`, the fruit's own Gaussians. `image_labels`
+then projects all fruits into one camera:
 
   - fruits whose bounding sphere misses the frustum are culled; the others get a silhouette,
-    the fruit rendered alone (`orchard.occlusion`, 'paper': its z-buffered points, 'ours': its
-    Gaussians). A fruit with no silhouette pixel inside the image gets no label.
+    the fruit rendered alone (`orchard.occlusion`, 'paper': its z-buffered points, 'ours': the
+    ellipsoid inscribed in its 3D box, or its own Gaussians). A fruit with no silhouette pixel
+    inside the image gets no label.
   - bbox2d is the box of the pixels the fruit's cloud points project into (pixel edges, end
     exclusive), clipped to the image: the whole fruit, occluded parts included, like the
     paper's boxes from the projected cloud. Measured against the synthetic truth boxes (default
     orchard, 600 x 400 photos, fruits of ~150 px) its mean IoU is 0.79, against 0.63 for the
-    box of the 'ours' silhouette, which the Gaussians' extent and the renderer's 0.3 px^2
-    dilation widen by about a pixel each side.
+    box of the 'ours' Gaussian silhouette, which the Gaussians' extent and the renderer's
+    0.3 px^2 dilation widen by about a pixel each side.
   - center, size, rotation, axis: the world box expressed in the camera frame
     (`freshnet_jax.geometry.transform_boxes`); pitch and yaw of the camera-frame axis.
   - calyx_uv: the projected calyx point; calyx_visible: that pixel is inside the image, the
@@ -109,8 +110,8 @@ def prepare_fruits(
 
     Args:
       clouds: the 3D annotations.
-      splat: the full splat; needed for the 'ours' occlusion method (each fruit's Gaussians:
-        its cloud's gaussian_ids, or for clouds without ids the Gaussians centred within
+      splat: the full splat; needed by 'ours' with silhouette 'gaussians' (each fruit's
+        Gaussians: its cloud's gaussian_ids, or for clouds without ids the Gaussians centred within
         `config.neighbour_radius_m` of its points; of those, the ones `_own_gaussians` keeps).
       boxes: optional F tuples (center [3], size [3], rotation [3, 3], axis [3]) of world boxes;
         default `orchard.annotations.fruit_box(points, calyx)`.
@@ -217,7 +218,12 @@ def image_labels(fruits: Fruits, camera: Camera, scene: occlusion.SceneDepth, co
     stacked = np.concatenate([fruits.points[i] for i in cand]) @ pose[:3, :3].T + pose[:3, 3]
     pts_cam = np.split(stacked, np.cumsum(counts)[:-1])
     gs = None if fruits.gaussians is None else [fruits.gaussians[i] for i in cand]
-    sils = occlusion.silhouettes(config.method, pts_cam, gs, camera, config)
+    cand_boxes = geometry.Boxes(
+        fruits.boxes.centers[cand], fruits.boxes.sizes[cand], fruits.boxes.rotations[cand]
+    )
+    sils = occlusion.silhouettes(
+        config.method, camera, config, points_cam=pts_cam, gaussians=gs, boxes=cand_boxes
+    )
     occ, fruit_px, sil_box, _ = occlusion.rates(sils, scene, config, index=cand)
     bbox = _point_boxes(stacked, np.repeat(np.arange(len(cand)), counts), len(cand), K, camera)
     bbox = np.where(np.isnan(bbox), sil_box, bbox)

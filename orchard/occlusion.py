@@ -12,23 +12,35 @@ with s_T the fruit pixels inside the image and s_O the occluded ones.
            of `point_radius_px` around its pixel (0: its own pixel only). Holes in the front of
            the cloud let points of the back show through; the splat is 5-8 cm nearer there, so
            fully visible fruits read as partly occluded (~13-16% in the paper).
-  'ours'   The fruit's own Gaussians (those its cloud was sampled from, or for imported clouds
-           those centred within `neighbour_radius_m` of its points; of those, the ones centred
-           within `own_radius_factor` x its radius of its centre) are rendered alone with the
-           splatter into a crop around the fruit: alpha > `alpha_threshold` is the silhouette
-           s_T (a closed surface, no holes). `visibility='depth'` (default): the paper's 15 mm
-           test on the alone-render's expected depth. `visibility='share'`: occluded where the
-           fruit's Gaussians carry less than `min_share` of the weight in the full render than
-           alone (w_full / alpha_alone < 0.5: more than half of the pixel shows something in
-           front); the full render then carries each Gaussian's fruit as two extra channels
-           (weight, weight x index) in its single pass (`scene_depth(..., owner)`). The depth
-           test counts a faint edge in front (alpha > tol / gap) as occluding already; 'share'
-           does not, but needs the splat itself as the full render.
+  'ours'   The fruit's silhouette from a closed surface, no holes; `silhouette` picks it:
+           'ellipsoid' (default): the ellipsoid inscribed in the fruit's 3D box (the label's
+           box: semi-axes size / 2 along its axes), ray-cast exactly through the pixel
+           centres; its depth is where each ray enters it. 'gaussians': the fruit's own
+           Gaussians (those its cloud was sampled from, or for imported clouds those centred
+           within `neighbour_radius_m` of its points; of those, the ones centred within
+           `own_radius_factor` x its radius of its centre) rendered alone with the splatter
+           into a crop around the fruit, alpha > `alpha_threshold`.
+           `visibility='depth'` (default): the paper's 15 mm test against the full splat.
+           `visibility='share'` ('gaussians' only): occluded where the fruit's Gaussians carry
+           less than `min_share` of the weight in the full render than alone (w_full /
+           alpha_alone < 0.5: more than half of the pixel shows something in front); the full
+           render then carries each Gaussian's fruit as two extra channels (weight, weight x
+           index) in its single pass (`scene_depth(..., owner)`). The depth test counts a
+           faint edge in front (alpha > tol / gap) as occluding already; 'share' does not, but
+           needs the splat itself as the full render.
+
+On the default orchard's splat (10 held-out photos, 522 labels, benchmarks/labels.py) the
+ellipsoid reads as well as the truth's own silhouette would: with the exact fruit mesh's
+silhouette and depth in the same test against the splat's surface depth, mae 5.97 points and
+3.3% on unoccluded fruits; 'ellipsoid' 6.06 / 3.3%; 'gaussians' 7.07 / 7.2% (its silhouettes
+overlap the true ones with a median IoU of 0.72, 8.6 mm behind the true surface). What is left
+is the splat's depth of what lies in front of the fruits.
 
 Measured against the synthetic orchard's truth (default config, 600 x 400 photos, fruits of
 ~150 px, every 8th photo: 541 labels, 37 with true occlusion <= 2%; clouds of ~2000 points per
 fruit drawn from a mesh splat's fruit Gaussians), with the exact depth and instance images as
-the full render: 'ours' (depth test) mae 2.4 points, bias -0.6, mean on unoccluded fruits 1.1%;
+the full render: 'ours' with its Gaussians (depth test; before surface depths) mae 2.4
+points, bias -0.6, mean on unoccluded fruits 1.1%;
 'paper' with 1 px discs 2.8 / -0.8 / 1.1%, with single-pixel points 1.9 / +0.2 / 4.4% (holes).
 With the mesh splat (orchard/mesh_splat.py defaults) as the full render, every method reads
 ~14 points too high (mae 14-15, unoccluded fruits at ~8%: its blurred leaves hide more of the
@@ -57,6 +69,7 @@ from gsplat_jax.camera import Camera, camera_center, crop_intrinsics
 from gsplat_jax.gaussians import Gaussians
 
 METHODS = ("paper", "ours")
+SILHOUETTES = ("ellipsoid", "gaussians")  # of 'ours'
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -65,8 +78,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.method = "ours"
     c.depth_tolerance_m = 0.015  # the paper's 15 mm
     c.point_radius_px = 1.0  # 'paper': disc radius of a point in the z-buffer
-    c.alpha_threshold = 0.5  # 'ours': silhouette of the fruit-alone render
-    c.visibility = "depth"  # 'ours': 'depth' (15 mm test) or 'share' (weight in the full render)
+    c.silhouette = "ellipsoid"  # 'ours': 'ellipsoid' (in the fruit's box) or 'gaussians'
+    c.alpha_threshold = 0.5  # 'ours', 'gaussians': silhouette of the fruit-alone render
+    # 'ours': 'depth' (15 mm test) or 'share' (weight in the full render; 'gaussians' only)
+    c.visibility = "depth"
     c.min_share = 0.5  # 'ours', 'share': visible where w_full >= min_share * alpha_alone
     c.neighbour_radius_m = 0.003  # 'ours', clouds without gaussian_ids
     # 'ours': of those Gaussians, a fruit's own are centred within this factor of its radius
@@ -385,15 +400,88 @@ def _render_one(fg: FruitGaussians, K, pose, camera: Camera, config) -> Silhouet
     return Silhouette(x0, y0, mask, depth, alpha.astype(np.float32))
 
 
-def silhouettes(method: str, points_cam: list, fruits_gaussians: list, camera: Camera, config):
-    """Dispatches to the configured method ('paper': points, 'ours': Gaussians)."""
+def ellipsoid_silhouettes(boxes, camera: Camera, config) -> list:
+    """The 'ours' method with `silhouette='ellipsoid'`: each fruit as the ellipsoid inscribed in
+    its 3D box, ray-cast exactly through the pixel centres (+0.5) of a crop around it.
+
+    Args:
+      boxes: F world-frame boxes (`freshnet_jax.geometry.Boxes`: centers [F, 3], sizes
+        [F, 3], rotations [F, 3, 3]); the ellipsoid's semi-axes are size / 2 along the
+        rotation's columns.
+      camera: the image's camera.
+
+    Returns:
+      F `Silhouette`s: mask, depth the camera-frame z where each pixel's ray enters the
+      ellipsoid (None where no ray enters it in front of `near_m` inside the image).
+    """
+    K = np.asarray(camera.K, np.float64)
+    pose = np.asarray(camera.cam_from_world, np.float64)
+    centers = np.asarray(boxes.centers, np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    rotations = pose[:3, :3] @ np.asarray(boxes.rotations, np.float64)
+    semi = np.asarray(boxes.sizes, np.float64) / 2
+    return [
+        _ellipsoid_one(c, r, s, K, camera.width, camera.height, float(config.near_m))
+        for c, r, s in zip(centers, rotations, semi, strict=True)
+    ]
+
+
+def _ellipsoid_one(center, rotation, semi, K, width: int, height: int, near: float):
+    """One ellipsoid (camera-frame center [3], rotation [3, 3], semi-axes [3]) -> Silhouette."""
+    r = float(semi.max())
+    x, y, z = center
+    if z + r <= near or r <= 0:
+        return None
+    if z - r > near:
+        # Every point p of the bounding sphere has |p_x / p_z - x / z| <= r (z + |x|) /
+        # (z (z - r)): a crop that holds its whole image.
+        su = K[0, 0] * r * (z + abs(x)) / (z * (z - r))
+        sv = K[1, 1] * r * (z + abs(y)) / (z * (z - r))
+        u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
+        x0, x1 = max(int(np.floor(u - su)), 0), min(int(np.ceil(u + su)) + 1, width)
+        y0, y1 = max(int(np.floor(v - sv)), 0), min(int(np.ceil(v + sv)) + 1, height)
+    else:  # straddles the near plane: the whole image
+        x0, y0, x1, y1 = 0, 0, width, height
+    if x1 <= x0 or y1 <= y0:
+        return None
+    cols, rows = np.meshgrid(np.arange(x0, x1) + 0.5, np.arange(y0, y1) + 0.5)
+    d = np.stack([(cols - K[0, 2]) / K[0, 0], (rows - K[1, 2]) / K[1, 1], np.ones_like(cols)], -1)
+    # The ray t d (t: camera z) in the ellipsoid's unit-sphere frame: t a - b, |t a - b| = 1.
+    a = (d @ rotation) / semi
+    b = (rotation.T @ center) / semi
+    qa, qb, qc = (a * a).sum(-1), -2.0 * (a @ b), b @ b - 1.0
+    disc = qb * qb - 4.0 * qa * qc
+    entry = (-qb - np.sqrt(np.maximum(disc, 0.0))) / (2.0 * qa)
+    mask = (disc > 0) & (entry > near)
+    if not mask.any():
+        return None
+    return Silhouette(x0, y0, mask, np.where(mask, entry, np.inf).astype(np.float32))
+
+
+def check_silhouette(config) -> str:
+    """config.silhouette if it is one of SILHOUETTES (and 'share' visibility comes with
+    'gaussians'), else ValueError naming the setting."""
+    kind = config.silhouette
+    if kind not in SILHOUETTES:
+        raise ValueError(f"labels.silhouette must be one of {SILHOUETTES}, got {kind!r}")
+    if kind != "gaussians" and config.visibility == "share":
+        raise ValueError("labels.visibility 'share' needs labels.silhouette 'gaussians'")
+    return kind
+
+
+def silhouettes(method: str, camera: Camera, config, *, points_cam=None, gaussians=None,
+                boxes=None) -> list:  # fmt: skip
+    """Dispatches to the configured method: 'paper' (points_cam: F camera-frame point arrays)
+    or 'ours' (boxes: the F fruits' world `Boxes` for 'ellipsoid'; gaussians: their F
+    `FruitGaussians` or None for 'gaussians')."""
     if method == "paper":
         return point_silhouettes(points_cam, camera.K, camera.width, camera.height, config)
-    if method == "ours":
-        if fruits_gaussians is None:
-            raise ValueError("occlusion method 'ours' needs the fruits' Gaussians")
-        return gaussian_silhouettes(fruits_gaussians, camera, config)
-    raise ValueError(f"occlusion method must be one of {METHODS}, got {method!r}")
+    if method != "ours":
+        raise ValueError(f"occlusion method must be one of {METHODS}, got {method!r}")
+    if check_silhouette(config) == "ellipsoid":
+        return ellipsoid_silhouettes(boxes, camera, config)
+    if gaussians is None:
+        raise ValueError("occlusion method 'ours' with silhouette 'gaussians' needs the splat")
+    return gaussian_silhouettes(gaussians, camera, config)
 
 
 # --------------------------------------------------------------------------- rates

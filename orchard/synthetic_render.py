@@ -292,6 +292,12 @@ class Renderer:
     def fruit_mask(self, slot: int, K, cam_from_world, width: int, height: int):
         """The fruit rendered alone: (bbox (x0, y0, x1, y1), mask [y1-y0, x1-x0] bool), or None
         when no pixel centre of the image sees it."""
+        res = self.fruit_depth(slot, K, cam_from_world, width, height)
+        return None if res is None else (res[0], np.isfinite(res[1]))
+
+    def fruit_depth(self, slot: int, K, cam_from_world, width: int, height: int):
+        """The fruit rendered alone: (bbox (x0, y0, x1, y1), depth [y1-y0, x1-x0] float32, the
+        camera-frame z of its surface, inf off it), or None when no pixel centre sees it."""
         box = self.fruit_bbox(slot, K, cam_from_world, width, height)
         if box is None:
             return None
@@ -299,8 +305,8 @@ class Renderer:
         o, d = camera_rays(
             np.asarray(K, np.float64), cam_from_world, pixel_grid(x0, y0, x1 - x0, y1 - y0)
         )
-        face, *_ = self._fruit_scene(slot).first_hit(np.ascontiguousarray(o), d)
-        mask = (face >= 0).reshape(y1 - y0, x1 - x0)
-        if not mask.any():
+        face, t, *_ = self._fruit_scene(slot).first_hit(np.ascontiguousarray(o), d)
+        if not (face >= 0).any():
             return None
-        return box, mask
+        depth = np.where(face >= 0, t, np.inf).astype(np.float32)  # t is z: rays have z = 1
+        return box, depth.reshape(y1 - y0, x1 - x0)

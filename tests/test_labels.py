@@ -130,7 +130,8 @@ def test_bad_input_is_refused_with_the_fruits_id():
         labels.prepare_fruits([FruitCloud(6, 0, good.points, good.calyx, None, np.arange(3))])
     fruits = _fruits(points=500)
     ours = occlusion.default_config()
-    with pytest.raises(ValueError, match="needs the fruits' Gaussians"):
+    ours.silhouette = "gaussians"
+    with pytest.raises(ValueError, match="'gaussians' needs the splat"):
         labels.image_labels(fruits, CAM, occlusion.SceneDepth(np.ones((80, 100)), None), ours)
     with pytest.raises(ValueError, match="does not match the camera"):
         labels.image_labels(fruits, CAM, occlusion.SceneDepth(np.ones((8, 10)), None), _paper())

@@ -1,6 +1,6 @@
-"""Occlusion rates (`orchard.occlusion`): the point z-buffer against a slow reference, both
-methods on a fruit half behind a plane of Gaussians, the holes that make the paper's method
-read visible fruits as occluded, and the report."""
+"""Occlusion rates (`orchard.occlusion`): the point z-buffer and the ellipsoid ray cast against
+slow references, every method on a fruit half behind a plane of Gaussians, the holes that make
+the paper's method read visible fruits as occluded, and the report."""
 
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def test_fruit_half_behind_a_plane_reads_half_occluded(half, method, visibility,
     depths; on median depths it agrees with 'share'."""
     g, fruit_ids, plane_ids, scene = half
     cam = fs.camera()
-    config = _config(method, visibility=visibility, depth_mode="ED")
+    config = _config(method, visibility=visibility, depth_mode="ED", silhouette="gaussians")
     ids = np.repeat(fruit_ids, -(-points // len(fruit_ids)))[:points]
     cloud = fs.cloud(3, CENTER, RADIUS, points, (0.6, 0, -0.8), ids)
     box = (np.asarray(CENTER), np.full(3, 2 * RADIUS), np.eye(3), np.asarray([1.0, 0, 0]))
@@ -149,7 +149,7 @@ def test_unoccluded_fruit_reads_visible_with_ours_but_not_with_a_holey_cloud():
     )
     assert occ_dense[0] < 0.02
     for visibility in ("share", "depth"):
-        ours = _config("ours", visibility=visibility)
+        ours = _config("ours", visibility=visibility, silhouette="gaussians")
         sil = occlusion.gaussian_silhouettes([occlusion.fruit_gaussians(g, fruit_ids)], cam, ours)
         occ_ours, px, _, _ = occlusion.rates(sil, scene, ours, index=[0])
         assert occ_ours[0] < 0.01
@@ -163,7 +163,7 @@ def test_gaussians_that_lent_the_cloud_a_few_points_from_elsewhere_are_not_the_f
     moves (0.55 -> 0.65)."""
     g, fruit_ids, plane_ids, scene = half
     cam = fs.camera()
-    config = _config("ours", visibility="share", depth_mode="ED")
+    config = _config("ours", visibility="share", depth_mode="ED", silhouette="gaussians")
     box = (np.asarray(CENTER), np.full(3, 2 * RADIUS), np.eye(3), np.asarray([1.0, 0, 0]))
     pm = np.asarray(g.means)[plane_ids]
     near = plane_ids[(pm[:, 0] > -0.04) & (np.abs(pm[:, 1]) < 0.05)]  # over the fruit's left
@@ -306,3 +306,122 @@ def _clipped_camera(width: int):
     import dataclasses
 
     return dataclasses.replace(fs.camera(64, 64), width=width)
+
+
+# --------------------------------------------------------------------------- ellipsoids
+
+
+def _boxes(centers, sizes, rotations):
+    from freshnet_jax import geometry
+
+    return geometry.Boxes(
+        np.asarray(centers, np.float64), np.asarray(sizes, np.float64),
+        np.asarray(rotations, np.float64),
+    )  # fmt: skip
+
+
+def _marched_entry(K, pose, center, rotation, semi, width, height):
+    """Obvious ray cast: march each pixel-centre ray in 0.05 mm steps of camera z through the
+    ellipsoid's slab and bisect the first step that lands inside. -> depth [H, W] (inf: miss)."""
+    out = np.full((height, width), np.inf)
+    ts = np.arange(0.5, 1.5, 5e-5)
+    world_from_cam = np.linalg.inv(pose)
+    for row in range(height):
+        for col in range(width):
+            d = np.array([(col + 0.5 - K[0, 2]) / K[0, 0], (row + 0.5 - K[1, 2]) / K[1, 1], 1.0])
+            pts = (ts[:, None] * d) @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+            q = ((pts - center) @ rotation) / semi
+            inside = np.nonzero((q * q).sum(-1) < 1.0)[0]
+            if not len(inside) or inside[0] == 0:
+                continue
+            lo, hi = ts[inside[0] - 1], ts[inside[0]]
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                p = mid * d @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]
+                qm = ((p - center) @ rotation) / semi
+                lo, hi = (lo, mid) if qm @ qm < 1.0 else (mid, hi)
+            out[row, col] = hi
+    return out
+
+
+def test_ellipsoid_silhouette_matches_a_marched_ray_cast():
+    """A tilted, elongated ellipsoid seen by a turned camera, partly outside the 40 x 30 image:
+    mask and entry depth of every pixel equal the marched rays'."""
+    from scipy.spatial.transform import Rotation
+
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [5, -8, 3], degrees=True).as_matrix()
+    pose[:3, 3] = [0.02, -0.01, 0.03]
+    cam = fs.camera(width=40, height=30, f=300.0, pose=pose)
+    rotation = Rotation.from_euler("zyx", [30, 50, -20], degrees=True).as_matrix()
+    center = np.linalg.inv(pose)[:3, :3] @ [0.03, 0.01, 0.95] + np.linalg.inv(pose)[:3, 3]
+    semi = np.array([0.05, 0.025, 0.035])
+    boxes = _boxes([center], [2 * semi], [rotation])
+    (sil,) = occlusion.ellipsoid_silhouettes(boxes, cam, _config("ours"))
+    ref = _marched_entry(cam.K, pose, center, rotation, semi, 40, 30)
+    full = np.full((30, 40), np.inf)
+    h, w = sil.mask.shape
+    assert sil.x0 + w <= 40 and sil.y0 + h <= 30
+    full[sil.y0 : sil.y0 + h, sil.x0 : sil.x0 + w] = np.where(sil.mask, sil.depth, np.inf)
+    np.testing.assert_array_equal(np.isfinite(full), np.isfinite(ref))
+    assert np.isfinite(ref).sum() > 200 and np.isfinite(ref[:, -1]).any()  # clipped on the right
+    np.testing.assert_allclose(full[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-6)
+
+
+def test_sphere_on_the_axis_is_its_exact_projected_disc():
+    """A sphere of radius r at distance z on the optical axis projects to the circle of radius
+    f r / sqrt(z^2 - r^2) about the principal point; its nearest pixels' rays enter it where the
+    quadratic of the ray and the sphere says."""
+    cam = fs.camera()
+    (sil,) = occlusion.ellipsoid_silhouettes(
+        _boxes([CENTER], [np.full(3, 2 * RADIUS)], [np.eye(3)]), cam, _config("ours")
+    )
+    full = np.zeros((64, 64), bool)
+    h, w = sil.mask.shape
+    full[sil.y0 : sil.y0 + h, sil.x0 : sil.x0 + w] = sil.mask
+    v, u = np.mgrid[0:64, 0:64] + 0.5
+    disc = (u - 32) ** 2 + (v - 32) ** 2 < (600 * RADIUS) ** 2 / (1 - RADIUS**2)
+    np.testing.assert_array_equal(full, disc)
+    # The four centre pixels' rays (slopes +-0.5 / 600 in x and y): |t d - c| = r, t their z.
+    a = 1 + 2 * (0.5 / 600) ** 2
+    nearest = (1 - np.sqrt(1 - a * (1 - RADIUS**2))) / a
+    assert sil.depth[sil.mask].min() == pytest.approx(nearest, abs=1e-6)
+    behind = _boxes([(0.0, 0.0, -1.0)], [np.full(3, 2 * RADIUS)], [np.eye(3)])
+    assert occlusion.ellipsoid_silhouettes(behind, cam, _config("ours")) == [None]
+
+
+@pytest.mark.parametrize("depth_mode", ["MD", "SD"])
+def test_ellipsoid_fruit_half_behind_a_plane_reads_the_planes_cover(half, depth_mode):
+    """The default 'ours' (ellipsoid in the fruit's box, depth test) on the half-hidden fruit:
+    occluded exactly where the plane alone has alpha > 0.5 (where its median and surface
+    depths place it); the fruit alone, without the plane, reads visible."""
+    g, fruit_ids, _, _ = half
+    cam = fs.camera()
+    config = _config("ours", depth_mode=depth_mode)
+    assert (config.silhouette, config.visibility) == ("ellipsoid", "depth")
+    box = (np.asarray(CENTER), np.full(3, 2 * RADIUS), np.eye(3), np.asarray([1.0, 0, 0]))
+    cloud = fs.cloud(3, CENTER, RADIUS, 1200, (0.6, 0, -0.8), fruit_ids)
+    fruits = labels.prepare_fruits([cloud], None, [box], config)  # needs no splat
+    lab = labels.image_labels(fruits, cam, occlusion.scene_depth(g, cam, config), config)
+    (sil,) = occlusion.ellipsoid_silhouettes(fruits.boxes, cam, config)
+    plane, _ = fs.splat(_PLANE)
+    _, plane_alpha, _ = rendering.render(plane, cam, render_mode="ED")
+    h, w = sil.mask.shape
+    hidden = np.asarray(plane_alpha)[sil.y0 : sil.y0 + h, sil.x0 : sil.x0 + w, 0] > 0.5
+    assert lab.fruit_px[0] == sil.mask.sum()
+    assert lab.occlusion[0] == pytest.approx(hidden[sil.mask].mean(), abs=0.01)
+    assert 0.5 < lab.occlusion[0] < 0.6
+    alone, _ = fs.splat(fs.fruit_discs(CENTER, RADIUS))
+    clear = labels.image_labels(fruits, cam, occlusion.scene_depth(alone, cam, config), config)
+    assert clear.occlusion[0] < 0.01
+
+
+def test_silhouette_settings_are_checked():
+    cam = fs.camera()
+    boxes = _boxes([CENTER], [np.full(3, 2 * RADIUS)], [np.eye(3)])
+    with pytest.raises(ValueError, match="labels.silhouette must be one of"):
+        occlusion.silhouettes("ours", cam, _config("ours", silhouette="mesh"), boxes=boxes)
+    with pytest.raises(ValueError, match="'share' needs labels.silhouette 'gaussians'"):
+        occlusion.silhouettes("ours", cam, _config("ours", visibility="share"), boxes=boxes)
+    with pytest.raises(ValueError, match="needs the splat"):
+        occlusion.silhouettes("ours", cam, _config("ours", silhouette="gaussians"), boxes=boxes)

@@ -104,6 +104,11 @@ def test_fruit_alone_mask_covers_visible_pixels(hole_scene):
     visible = render.fruit == 0
     assert not np.any(visible[:y0]) and not np.any(visible[y1:])
     assert np.all(mask[visible[y0:y1, x0:x1]])
+    # Its depth alone is the full render's where it is visible, and finite exactly on the mask.
+    _, depth = renderer.fruit_depth(0, K, np.eye(4), W, H)
+    np.testing.assert_array_equal(np.isfinite(depth), mask)
+    seen = visible[y0:y1, x0:x1]
+    np.testing.assert_allclose(depth[seen], render.depth[y0:y1, x0:x1][seen], rtol=1e-6)
     behind = np.eye(4)
     behind[:3, :3] = np.diag([-1.0, 1.0, -1.0])  # looking away from the scene
     assert renderer.fruit_mask(0, K, behind, W, H) is None
