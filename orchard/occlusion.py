@@ -91,11 +91,12 @@ def default_config() -> ml_collections.ConfigDict:
     c.crop_margin_px = 2  # 'ours': added around the Gaussians' 2-sigma extent
     c.max_margin_px = 48  # 'ours': cap of that extent (guards against huge Gaussians)
     c.near_m = 0.01
-    # Depth of the depth test, in both renders: 'SD' surface depth, 'MD' median depth (none
-    # where the alpha stays below 0.5 in either) or 'ED' expected depth. On all 4,700 photo
-    # labels of the default orchard's build, 'ours' (with own_radius_factor) reads mae 7.6
-    # points, 7.3% on unoccluded fruits with SD; on 10 photos (benchmarks/labels, 522
-    # labels) SD 7.1 / 7.2%, MD 7.2 / 6.1%, ED 11.0 / 3.8% (ED underestimates: bias -3.6).
+    # Depth of the depth test (the full splat's; the fruit's too with 'gaussians'): 'SD'
+    # surface depth, 'MD' median depth (none where the alpha stays below 0.5) or 'ED'
+    # expected depth. On all 4,708 photo labels of the default orchard's build, 'ours'
+    # (ellipsoid) reads mae 6.4 points, 4.1% on unoccluded fruits with SD; on 10 photos
+    # (benchmarks/labels, 522 labels) SD 6.1 / 3.3%, MD 7.1 / 3.5%, ED 12.8 / 1.8% (ED
+    # underestimates: bias -8.3).
     c.depth_mode = "SD"
     return c
 
