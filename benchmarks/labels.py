@@ -60,12 +60,13 @@ def _truth_silhouettes(orchard_dir, splat, names, cams, keys, config) -> dict:
     truth = build.read_truth(orchard_dir)
     est, tru = [], []
     for name, cam in zip(names, cams, strict=True):
-        fids = sorted(fid for n, fid in keys if n == name)
-        sils = []
-        for fid in fids:
+        fids, sils = [], []
+        for fid in sorted(fid for n, fid in keys if n == name):
             res = renderer.fruit_depth(fid, cam.K, cam.cam_from_world, cam.width, cam.height)
-            (x0, y0, _, _), depth = res
-            sils.append(occlusion.Silhouette(x0, y0, np.isfinite(depth), depth))
+            if res is not None:  # the benchmark's float32 camera can miss an edge pixel
+                (x0, y0, _, _), depth = res
+                fids.append(fid)
+                sils.append(occlusion.Silhouette(x0, y0, np.isfinite(depth), depth))
         occ, *_ = occlusion.rates(sils, occlusion.scene_depth(splat, cam, config), config)
         est += occ.tolist()
         tru += [truth[(name, fid)] for fid in fids]
@@ -148,7 +149,9 @@ def main() -> None:
         print(f"{variant:22s}: {count} labels on {len(cams)} photos in {seconds:.1f} s "
               f"({count / seconds:.1f} labels/s, {seconds / len(cams):.2f} s/photo); "
               f"{_summary(report)}")  # fmt: skip
-    if labelled:
+    if not labelled:
+        print(f"truth-silhouette: needs {config.labels.depth_mode} in --depth-modes")
+    else:
         variant = f"truth-silhouette/{config.labels.depth_mode}"
         results[variant] = _truth_silhouettes(
             orchard_dir, splat, names, cams, labelled, config.labels

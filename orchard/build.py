@@ -270,7 +270,9 @@ def build_datasets(config, out) -> dict:
     """Runs the whole build into `out` (see the module docstring); returns the build summary."""
     _check_depth_mode(config)  # both depth settings before any work
     occlusion.check_depth_mode(config.labels.depth_mode, "labels.depth_mode")
-    occlusion.check_silhouette(config.labels)  # the report computes 'ours' whatever the method
+    report = config.annotations.source == "simulate" and config.original
+    if config.labels.method == "ours" or report:  # the report computes both methods
+        occlusion.check_silhouette(config.labels)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scene_dir = pathlib.Path(config.orchard)

@@ -128,6 +128,9 @@ def prepare_fruits(
         raise ValueError(f"prepare_fruits: {len(boxes)} boxes for {len(clouds)} clouds")
     centers = np.asarray([b[0] for b in boxes], np.float64).reshape(-1, 3)
     sizes = np.asarray([b[1] for b in boxes], np.float64).reshape(-1, 3)
+    for c, size in zip(clouds, sizes, strict=True):
+        if not (np.all(np.isfinite(size)) and np.all(size > 0)):
+            raise ValueError(f"fruit {c.id}: box sizes must be finite and positive, got {size}")
     rotations = np.asarray([b[2] for b in boxes], np.float64).reshape(-1, 3, 3)
     points = [np.asarray(c.points, np.float64) for c in clouds]
     # Sphere around the box and every point (points may stray outside a fitted box).

@@ -479,6 +479,8 @@ def silhouettes(method: str, camera: Camera, config, *, points_cam=None, gaussia
     if method != "ours":
         raise ValueError(f"occlusion method must be one of {METHODS}, got {method!r}")
     if check_silhouette(config) == "ellipsoid":
+        if boxes is None:
+            raise ValueError("occlusion method 'ours' with silhouette 'ellipsoid' needs the boxes")
         return ellipsoid_silhouettes(boxes, camera, config)
     if gaussians is None:
         raise ValueError("occlusion method 'ours' with silhouette 'gaussians' needs the splat")

@@ -44,6 +44,24 @@ def test_unknown_depth_mode_is_refused_before_any_work(smoke_orchard, tmp_path, 
     assert not (tmp_path / "out").exists()
 
 
+def test_share_visibility_without_gaussian_silhouettes_is_refused_before_any_work(
+    smoke_orchard, tmp_path
+):
+    """'ours' runs (as the method, or for the report beside 'paper' on a simulated scene):
+    'share' with the ellipsoid is refused at once; 'paper' on imported annotations passes the
+    check (and fails later, on the missing splat file)."""
+    c = _config(smoke_orchard, tmp_path / "x.ply")
+    c.labels.visibility = "share"
+    for method in ("ours", "paper"):
+        c.labels.method = method
+        with pytest.raises(ValueError, match="'share' needs labels.silhouette 'gaussians'"):
+            build.build_datasets(c, tmp_path / "out")
+        assert not (tmp_path / "out").exists()
+    c.annotations.source = "clouds"
+    with pytest.raises(FileNotFoundError):
+        build.build_datasets(c, tmp_path / "out")
+
+
 def test_read_truth_keys_by_image_and_fruit(smoke_orchard):
     truth = build.read_truth(smoke_orchard)
     first = json.loads((smoke_orchard / "visibility.jsonl").read_text().splitlines()[0])

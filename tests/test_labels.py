@@ -128,6 +128,9 @@ def test_bad_input_is_refused_with_the_fruits_id():
         labels.prepare_fruits([good, bad], None, [None, None])
     with pytest.raises(ValueError, match="fruit 6: gaussian_ids"):
         labels.prepare_fruits([FruitCloud(6, 0, good.points, good.calyx, None, np.arange(3))])
+    flat = (CENTER_W, np.array([0.08, 0.0, 0.08]), np.eye(3), np.array([1.0, 0, 0]))
+    with pytest.raises(ValueError, match="fruit 4: box sizes must be finite and positive"):
+        labels.prepare_fruits([good], None, [flat])
     fruits = _fruits(points=500)
     ours = occlusion.default_config()
     ours.silhouette = "gaussians"

@@ -320,11 +320,12 @@ def _boxes(centers, sizes, rotations):
     )  # fmt: skip
 
 
-def _marched_entry(K, pose, center, rotation, semi, width, height):
-    """Obvious ray cast: march each pixel-centre ray in 0.05 mm steps of camera z through the
-    ellipsoid's slab and bisect the first step that lands inside. -> depth [H, W] (inf: miss)."""
+def _marched_entry(K, pose, center, rotation, semi, width, height, near):
+    """Obvious ray cast: march each pixel-centre ray in 0.05 mm steps of camera z from `near`
+    and bisect the first step that lands inside (a ray already inside at `near` entered before
+    it: a miss). -> depth [H, W] (inf: miss)."""
     out = np.full((height, width), np.inf)
-    ts = np.arange(0.5, 1.5, 5e-5)
+    ts = np.arange(near, 1.5, 5e-5)
     world_from_cam = np.linalg.inv(pose)
     for row in range(height):
         for col in range(width):
@@ -344,8 +345,17 @@ def _marched_entry(K, pose, center, rotation, semi, width, height):
     return out
 
 
-def test_ellipsoid_silhouette_matches_a_marched_ray_cast():
-    """A tilted, elongated ellipsoid seen by a turned camera, partly outside the 40 x 30 image:
+@pytest.mark.parametrize(
+    "center_cam,euler,semi,near",
+    [
+        ((0.03, 0.01, 0.95), (30, 50, -20), (0.05, 0.025, 0.035), 0.01),  # clipped on the right
+        ((-0.06, -0.045, 0.9), (-40, 10, 70), (0.03, 0.045, 0.02), 0.01),  # clipped top left
+        ((0.0, 0.0, 0.52), (0, 0, 0), (0.04, 0.04, 0.04), 0.5),  # cut by the near plane
+    ],
+)
+def test_ellipsoid_silhouette_matches_a_marched_ray_cast(center_cam, euler, semi, near):
+    """A tilted ellipsoid seen by a turned camera, partly outside the 40 x 30 image, or
+    straddling the near plane (a whole-image crop; rays that enter it before `near` miss):
     mask and entry depth of every pixel equal the marched rays'."""
     from scipy.spatial.transform import Rotation
 
@@ -353,18 +363,21 @@ def test_ellipsoid_silhouette_matches_a_marched_ray_cast():
     pose[:3, :3] = Rotation.from_euler("xyz", [5, -8, 3], degrees=True).as_matrix()
     pose[:3, 3] = [0.02, -0.01, 0.03]
     cam = fs.camera(width=40, height=30, f=300.0, pose=pose)
-    rotation = Rotation.from_euler("zyx", [30, 50, -20], degrees=True).as_matrix()
-    center = np.linalg.inv(pose)[:3, :3] @ [0.03, 0.01, 0.95] + np.linalg.inv(pose)[:3, 3]
-    semi = np.array([0.05, 0.025, 0.035])
+    rotation = Rotation.from_euler("zyx", euler, degrees=True).as_matrix()
+    world_from_cam = np.linalg.inv(pose)
+    center = world_from_cam[:3, :3] @ center_cam + world_from_cam[:3, 3]
+    semi = np.asarray(semi)
     boxes = _boxes([center], [2 * semi], [rotation])
-    (sil,) = occlusion.ellipsoid_silhouettes(boxes, cam, _config("ours"))
-    ref = _marched_entry(cam.K, pose, center, rotation, semi, 40, 30)
+    (sil,) = occlusion.ellipsoid_silhouettes(boxes, cam, _config("ours", near_m=near))
+    ref = _marched_entry(cam.K, pose, center, rotation, semi, 40, 30, near)
     full = np.full((30, 40), np.inf)
     h, w = sil.mask.shape
     assert sil.x0 + w <= 40 and sil.y0 + h <= 30
     full[sil.y0 : sil.y0 + h, sil.x0 : sil.x0 + w] = np.where(sil.mask, sil.depth, np.inf)
     np.testing.assert_array_equal(np.isfinite(full), np.isfinite(ref))
-    assert np.isfinite(ref).sum() > 200 and np.isfinite(ref[:, -1]).any()  # clipped on the right
+    assert 50 < np.isfinite(ref).sum() < 1100
+    edges = [ref[:, 0], ref[:, -1], ref[0], ref[-1]]
+    assert any(np.isfinite(e).any() for e in edges) or near > 0.1  # clipped by the image
     np.testing.assert_allclose(full[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-6)
 
 
@@ -423,5 +436,7 @@ def test_silhouette_settings_are_checked():
         occlusion.silhouettes("ours", cam, _config("ours", silhouette="mesh"), boxes=boxes)
     with pytest.raises(ValueError, match="'share' needs labels.silhouette 'gaussians'"):
         occlusion.silhouettes("ours", cam, _config("ours", visibility="share"), boxes=boxes)
+    with pytest.raises(ValueError, match="'ellipsoid' needs the boxes"):
+        occlusion.silhouettes("ours", cam, _config("ours"))
     with pytest.raises(ValueError, match="needs the splat"):
         occlusion.silhouettes("ours", cam, _config("ours", silhouette="gaussians"), boxes=boxes)
