@@ -85,7 +85,11 @@ def half():
 
 
 @pytest.mark.parametrize(
-    "method,visibility,points", [("ours", "share", 1200), ("paper", "depth", 20000)]
+    "method,visibility,points",
+    [
+        pytest.param("ours", "share", 1200, marks=pytest.mark.slow),  # ~40 s: 6 renders
+        ("paper", "depth", 20000),
+    ],
 )
 def test_fruit_half_behind_a_plane_reads_half_occluded(half, method, visibility, points):
     """The plane's edge is blurred by its Gaussians: its alpha is 0.5 about a pixel right of the
@@ -253,6 +257,7 @@ def test_scene_depth_with_rgb_is_one_pass_of_the_separate_renders(half):
     assert one.fruit_weight.max() > 0.9
 
 
+@pytest.mark.slow  # ~30 s: compiles a render per crop width on purpose
 def test_fruit_alone_renders_never_overflow_and_compile_once_per_size():
     """A fruit of huge Gaussians (each covering every tile of its crop) fits the buffer of
     `alone_capacity`; the compiled render equals the eager, exactly sized one; and crops of the
@@ -407,7 +412,8 @@ def test_sphere_on_the_axis_is_its_exact_projected_disc():
 def test_ellipsoid_fruit_half_behind_a_plane_reads_the_planes_cover(half, depth_mode):
     """The default 'ours' (ellipsoid in the fruit's box, depth test) on the half-hidden fruit:
     occluded exactly where the plane alone has alpha > 0.5 (where its median and surface
-    depths place it); the fruit alone, without the plane, reads visible."""
+    depths place it); the fruit alone, without the plane, reads visible (on its expected
+    depth)."""
     g, fruit_ids, _, _ = half
     cam = fs.camera()
     config = _config("ours", depth_mode=depth_mode)
@@ -415,7 +421,10 @@ def test_ellipsoid_fruit_half_behind_a_plane_reads_the_planes_cover(half, depth_
     box = (np.asarray(CENTER), np.full(3, 2 * RADIUS), np.eye(3), np.asarray([1.0, 0, 0]))
     cloud = fs.cloud(3, CENTER, RADIUS, 1200, (0.6, 0, -0.8), fruit_ids)
     fruits = labels.prepare_fruits([cloud], None, [box], config)  # needs no splat
-    lab = labels.image_labels(fruits, cam, occlusion.scene_depth(g, cam, config), config)
+    owner = np.full(g.capacity, -1)
+    owner[fruit_ids] = 0  # unused by the depth test; the render compiled for the others
+    scene = occlusion.scene_depth(g, cam, config, owner)
+    lab = labels.image_labels(fruits, cam, scene, config)
     (sil,) = occlusion.ellipsoid_silhouettes(fruits.boxes, cam, config)
     plane, _ = fs.splat(_PLANE)
     _, plane_alpha, _ = rendering.render(plane, cam, render_mode="ED")
@@ -424,8 +433,8 @@ def test_ellipsoid_fruit_half_behind_a_plane_reads_the_planes_cover(half, depth_
     assert lab.fruit_px[0] == sil.mask.sum()
     assert lab.occlusion[0] == pytest.approx(hidden[sil.mask].mean(), abs=0.01)
     assert 0.5 < lab.occlusion[0] < 0.6
-    alone, _ = fs.splat(fs.fruit_discs(CENTER, RADIUS))
-    clear = labels.image_labels(fruits, cam, occlusion.scene_depth(alone, cam, config), config)
+    alone, (ids,) = fs.splat(fs.fruit_discs(CENTER, RADIUS))
+    clear = labels.image_labels(fruits, cam, _scene(alone, ids), config)
     assert clear.occlusion[0] < 0.01
 
 
