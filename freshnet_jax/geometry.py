@@ -32,6 +32,10 @@ class Boxes:
         """[..., 3] fruit axes (the first rotation column)."""
         return self.rotations[..., :, 0]
 
+    def take(self, index) -> Boxes:
+        """The boxes at `index` (an index array or mask over the leading axis)."""
+        return Boxes(self.centers[index], self.sizes[index], self.rotations[index])
+
 
 def _normalize(v, xnp, eps=1e-12):
     n = xnp.sqrt(xnp.sum(v * v, axis=-1, keepdims=True))

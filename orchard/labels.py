@@ -221,12 +221,10 @@ def image_labels(fruits: Fruits, camera: Camera, scene: occlusion.SceneDepth, co
     stacked = np.concatenate([fruits.points[i] for i in cand]) @ pose[:3, :3].T + pose[:3, 3]
     pts_cam = np.split(stacked, np.cumsum(counts)[:-1])
     gs = None if fruits.gaussians is None else [fruits.gaussians[i] for i in cand]
-    cand_boxes = geometry.Boxes(
-        fruits.boxes.centers[cand], fruits.boxes.sizes[cand], fruits.boxes.rotations[cand]
-    )
     sils = occlusion.silhouettes(
-        config.method, camera, config, points_cam=pts_cam, gaussians=gs, boxes=cand_boxes
-    )
+        config.method, camera, config, points_cam=pts_cam, gaussians=gs,
+        boxes=fruits.boxes.take(cand),
+    )  # fmt: skip
     occ, fruit_px, sil_box, _ = occlusion.rates(sils, scene, config, index=cand)
     bbox = _point_boxes(stacked, np.repeat(np.arange(len(cand)), counts), len(cand), K, camera)
     bbox = np.where(np.isnan(bbox), sil_box, bbox)
@@ -234,10 +232,7 @@ def image_labels(fruits: Fruits, camera: Camera, scene: occlusion.SceneDepth, co
     idx = cand[keep]
     if not len(idx):
         return Labels.empty()
-    world = geometry.Boxes(
-        fruits.boxes.centers[idx], fruits.boxes.sizes[idx], fruits.boxes.rotations[idx]
-    )
-    boxes = geometry.transform_boxes(world, pose)
+    boxes = geometry.transform_boxes(fruits.boxes.take(idx), pose)
     axis = boxes.axes
     pitch, yaw = geometry.pitch_yaw_from_axis(axis)
     calyx_uv, calyx_visible = _calyx(fruits.calyx[idx], pose, K, camera, scene, config)
