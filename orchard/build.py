@@ -288,7 +288,10 @@ def build_datasets(config, out) -> dict:
 
     t0 = time.perf_counter()
     clouds = load_annotations(config, scene_dir, splat, trees, out)
-    fruits = labels.prepare_fruits(clouds, splat, config=config.labels)
+    # The fruits' own Gaussians (and the owner channels of every render) only where a
+    # silhouette is made of them: the ellipsoid and the paper's point discs need neither.
+    own = config.labels.silhouette == "gaussians"
+    fruits = labels.prepare_fruits(clouds, splat if own else None, config=config.labels)
     tree_splats.write_tree_splats(splat, trees, out / "trees")
     tree_gs = {int(t.id): tree_splats.tree_gaussians(splat, t, keep_capacity=True) for t in trees}
     timings["annotations_s"] = time.perf_counter() - t0
