@@ -36,27 +36,18 @@ from orchard import annotations as ann
 from orchard import build, labels, occlusion, tree_splats, views
 
 
-def _world(orchard_dir: pathlib.Path):
-    """The synthetic orchard's world and render config, rebuilt from its orchard.json."""
-    from orchard import synthetic_world
-
-    doc = json.loads((orchard_dir / "orchard.json").read_text())
-    config = ml_collections.ConfigDict(doc["config"])
-    return synthetic_world.build_world(config), config.render
-
-
 def _mesh_splat(orchard_dir: pathlib.Path):
-    from orchard import mesh_splat
+    from orchard import mesh_splat, synthetic
 
-    return mesh_splat.mesh_to_gaussians(*_world(orchard_dir))
+    return mesh_splat.mesh_to_gaussians(*synthetic.load_world(orchard_dir))
 
 
 def _truth_silhouettes(orchard_dir, splat, names, cams, keys, config) -> dict:
     """The floor the splat sets: the true fruit meshes' silhouettes and exact depths in the
     same depth test against the splat's render, on the labels `keys` {(image, fruit id)}."""
-    from orchard import synthetic_render
+    from orchard import synthetic, synthetic_render
 
-    renderer = synthetic_render.Renderer(*_world(orchard_dir))
+    renderer = synthetic_render.Renderer(*synthetic.load_world(orchard_dir))
     truth = build.read_truth(orchard_dir)
     est, tru = [], []
     for name, cam in zip(names, cams, strict=True):

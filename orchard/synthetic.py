@@ -35,6 +35,7 @@ import shutil
 import time
 
 import cv2
+import ml_collections
 import numpy as np
 
 from orchard import annotations as ann
@@ -68,6 +69,17 @@ def is_built(workdir, config) -> bool:
         return json.loads(marker.read_text()).get("config_hash") == config_hash(config)
     except (json.JSONDecodeError, OSError):
         return False
+
+
+def load_world(orchard_dir) -> tuple[sw.World, ml_collections.ConfigDict]:
+    """The world of a built orchard and its render config, rebuilt from its orchard.json (the
+    world is procedural: its config decides it). ValueError naming the folder if it holds no
+    finished build."""
+    marker = pathlib.Path(orchard_dir) / MARKER
+    if not marker.exists():
+        raise ValueError(f"{orchard_dir}: no {MARKER} (not a synthetic orchard, or unfinished)")
+    config = ml_collections.ConfigDict(json.loads(marker.read_text())["config"])
+    return sw.build_world(config), config.render
 
 
 def make_orchard(config, workdir) -> dict:

@@ -116,29 +116,34 @@ def visibility(renderer: sr.Renderer, render: sr.Render, photo: Photo) -> list[d
     """
     out = []
     for slot in range(renderer.world.num_fruits):
-        res = renderer.fruit_mask(slot, photo.K, photo.cam_from_world, photo.width, photo.height)
-        if res is None:
-            continue
-        (x0, y0, x1, y1), mask = res
-        vis = (render.fruit[y0:y1, x0:x1] == slot) & mask
-        pixels, visible = int(mask.sum()), int(vis.sum())
-        ys, xs = np.nonzero(mask)
-        out.append(
-            dict(
-                image=photo.name,
-                fruit_id=slot,
-                pixels=pixels,
-                visible_pixels=visible,
-                occlusion=round(1.0 - visible / pixels, 6),
-                bbox=[
-                    int(x0 + xs.min()),
-                    int(y0 + ys.min()),
-                    int(x0 + xs.max() + 1),
-                    int(y0 + ys.max() + 1),
-                ],
-            )  # fmt: skip
-        )
+        res = fruit_visibility(renderer, render, slot, photo)
+        if res is not None:
+            out.append(dict(image=photo.name, fruit_id=slot, **res))
     return out
+
+
+def fruit_visibility(renderer: sr.Renderer, render: sr.Render, slot: int, photo) -> dict | None:
+    """One fruit's exact visibility in a render (see `visibility`): dict of pixels,
+    visible_pixels, occlusion, bbox; None where no pixel centre of the image sees it alone.
+    photo: anything with K, cam_from_world, width, height."""
+    res = renderer.fruit_mask(slot, photo.K, photo.cam_from_world, photo.width, photo.height)
+    if res is None:
+        return None
+    (x0, y0, x1, y1), mask = res
+    vis = (render.fruit[y0:y1, x0:x1] == slot) & mask
+    pixels, visible = int(mask.sum()), int(vis.sum())
+    ys, xs = np.nonzero(mask)
+    return dict(
+        pixels=pixels,
+        visible_pixels=visible,
+        occlusion=round(1.0 - visible / pixels, 6),
+        bbox=[
+            int(x0 + xs.min()),
+            int(y0 + ys.min()),
+            int(x0 + xs.max()) + 1,
+            int(y0 + ys.max()) + 1,
+        ],
+    )
 
 
 def sample_points(rng, renderer: sr.Renderer, render: sr.Render, photo: Photo, n, max_depth):

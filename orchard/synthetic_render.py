@@ -5,7 +5,9 @@ For any pinhole camera (K [3, 3], pixel centres at +0.5; cam_from_world [4, 4], 
 pixel centre, not the ray length), and the instance buffers: annotated fruit id, tree index and
 material. Rays are cast with directions R^T K^-1 (u, v, 1), whose camera-frame z is 1, so the hit
 parameter is the z-depth itself. `Renderer.fruit_mask` renders one fruit alone (no occluders)
-for the true occlusion rate: occluded pixels / fruit pixels inside the image.
+for the true occlusion rate: occluded pixels / fruit pixels inside the image. `render(...,
+tree=t)` renders tree t alone (the ground, posts and other trees let the rays through; their
+shadows stay), as a tree's own splat is rendered for its novel views.
 
 Embree works in float32; vertices are stored relative to the scene's centre, so positions are
 exact to a few micrometres. Without embreex a (much slower) pure-trimesh intersector is used.
@@ -144,21 +146,37 @@ class Renderer:
         annotated[has_fruit] = np.asarray(world.fruits.annotated, bool)[world.face_fruit[has_fruit]]
         self.public_fruit = np.where(annotated, world.face_fruit, -1).astype(np.int32)
         self._fruit_scenes: dict[int, Intersector] = {}
+        self._tree_scenes: dict[int, tuple[Intersector, np.ndarray]] = {}
 
-    def trace(self, origins, dirs, tfar=None):
-        """Chunked first-hit queries (see Intersector.first_hit)."""
+    def trace(self, origins, dirs, tfar=None, tree: int | None = None):
+        """Chunked first-hit queries (see Intersector.first_hit) against the whole world, or
+        against the faces of tree index `tree` alone (faces still World face indices)."""
+        scene, index = (self.scene, None) if tree is None else self._tree_scene(int(tree))
         chunk = int(self.rc.chunk_rays)
         if len(origins) == 0:
-            return self.scene.first_hit(np.zeros((0, 3)), np.zeros((0, 3)))
+            return scene.first_hit(np.zeros((0, 3)), np.zeros((0, 3)))
         outs = [
-            self.scene.first_hit(
+            scene.first_hit(
                 origins[s : s + chunk],
                 dirs[s : s + chunk],
                 None if tfar is None else tfar[s : s + chunk],
             )
             for s in range(0, len(origins), chunk)
         ]
-        return tuple(np.concatenate(x) for x in zip(*outs, strict=True))
+        face, t, u, v = (np.concatenate(x) for x in zip(*outs, strict=True))
+        if index is not None:
+            face = np.where(face >= 0, index[np.maximum(face, 0)], -1).astype(np.int32)
+        return face, t, u, v
+
+    def _tree_scene(self, tree: int) -> tuple[Intersector, np.ndarray]:
+        """The faces of one tree (its wood, leaves and fruit) and their World face indices."""
+        if tree not in self._tree_scenes:
+            index = np.nonzero(self.world.face_tree == tree)[0].astype(np.int32)
+            if not len(index):
+                raise ValueError(f"the world has no tree {tree}")
+            scene = Intersector(self.world.vertices, self.world.faces[index], self.origin)
+            self._tree_scenes[tree] = (scene, index)
+        return self._tree_scenes[tree]
 
     def shade(self, origins, dirs, face, t, u, v, footprint_scale):
         """Colours [N, 3] float32 of the rays' hits (sky where face < 0)."""
@@ -212,14 +230,15 @@ class Renderer:
             out[idx] = (face < 0).astype(np.float32)
         return front, back
 
-    def render(self, K, cam_from_world, width: int, height: int) -> Render:
+    def render(self, K, cam_from_world, width: int, height: int, tree: int | None = None) -> Render:
         """Renders a full photo (see Render). Pixel (i, j) samples image point (j+.5, i+.5) for
         depth and instances; colour is anti-aliased where the pixel straddles an edge (another
-        object or a depth step beside it): there it is the mean of supersample^2 samples."""
+        object or a depth step beside it): there it is the mean of supersample^2 samples.
+        tree: render that tree index alone (everything else is transparent but casts shadows)."""
         K = np.asarray(K, np.float64)
         uv = pixel_grid(0, 0, width, height)
         o, d = camera_rays(K, cam_from_world, uv)
-        face, t, u, v = self.trace(o, d)
+        face, t, u, v = self.trace(o, d, tree=tree)
         scale = 1.0 / K[0, 0]
         rgb = self.shade(o, d, face, t, u, v, scale)
         ss = int(self.rc.supersample)
@@ -230,7 +249,7 @@ class Renderer:
                 for b in range(ss):
                     off = ((b + 0.5) / ss - 0.5, (a + 0.5) / ss - 0.5)
                     o2, d2 = camera_rays(K, cam_from_world, uv[edge] + off)
-                    acc += self.shade(o2, d2, *self.trace(o2, d2), scale / ss)
+                    acc += self.shade(o2, d2, *self.trace(o2, d2, tree=tree), scale / ss)
             rgb[edge] = acc / (ss * ss)
         hit = face >= 0
         fc = np.maximum(face, 0)

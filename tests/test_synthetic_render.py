@@ -2,54 +2,18 @@
 
 import numpy as np
 import pytest
-import trimesh
 
 from configs import orchard as orchard_config
 from orchard import synthetic_capture as capture
 from orchard import synthetic_render as sr
 from orchard import synthetic_world as sw
-
-W, H, F = 120, 100, 100.0
-K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
-HOLE = 0.1  # half size of the square hole in the plane at z = 1
-PLANE_Z, SPHERE_Z, RADIUS = 1.0, 3.0, 0.5
-
-
-def _plane_with_hole(h, z, outer=2.0):
-    xs = [-outer, -h, h, outer]
-    verts, faces = [], []
-    for i in range(3):
-        for j in range(3):
-            if i == 1 and j == 1:
-                continue  # the hole
-            k = len(verts)
-            verts += [[xs[i], xs[j], z], [xs[i + 1], xs[j], z], [xs[i + 1], xs[j + 1], z],
-                      [xs[i], xs[j + 1], z]]  # fmt: skip
-            faces += [[k, k + 1, k + 2], [k, k + 2, k + 3]]
-    return np.array(verts), np.array(faces)
+from tests import hole_scene as scenes
+from tests.hole_scene import HOLE, PLANE_Z, RADIUS, SPHERE_Z, F, H, K, W, plane_with_hole
 
 
 @pytest.fixture(scope="module")
 def hole_scene():
-    sphere = trimesh.creation.icosphere(subdivisions=5, radius=RADIUS)
-    centre = np.array([0.0, 0.0, SPHERE_Z])
-    axis = np.array([0.0, 0.0, -1.0])
-    rot = np.stack([axis, [1.0, 0, 0], np.cross(axis, [1.0, 0, 0])], -1)
-    pv, pf = _plane_with_hole(HOLE, PLANE_Z)
-    world = sw.custom_world(
-        [
-            dict(vertices=pv, faces=pf, material=sw.POST),
-            dict(
-                vertices=sphere.vertices + centre, faces=sphere.faces, material=sw.FRUIT, fruit=0,
-                tree=0, center=centre, rotation=rot, size=[2 * RADIUS] * 3,
-                calyx=centre + RADIUS * axis, normals=sphere.vertex_normals,
-            ),
-        ]
-    )  # fmt: skip
-    config = orchard_config.get_config("smoke")
-    renderer = sr.Renderer(world, config.render)
-    photo = capture.Photo("hole.png", K, np.eye(4), W, H)
-    return renderer, renderer.render(K, np.eye(4), W, H), photo
+    return scenes.hole_scene()
 
 
 def test_hole_scene_gives_the_exact_occlusion_rate(hole_scene):
@@ -132,9 +96,29 @@ def test_sky_has_no_depth_and_rgb_is_deterministic():
 
 
 def test_a_world_without_fruit_renders():
-    pv, pf = _plane_with_hole(HOLE, PLANE_Z)
+    pv, pf = plane_with_hole(HOLE, PLANE_Z)
     world = sw.custom_world([dict(vertices=pv, faces=pf, material=sw.POST)])
     renderer = sr.Renderer(world, orchard_config.get_config("smoke").render)
     out = renderer.render(K, np.eye(4), W, H)
     assert np.all(renderer.public_fruit == -1)
     assert np.isfinite(out.depth[H // 2, 0]) and out.depth[H // 2, 0] > 0
+
+
+def test_tree_alone_render_lets_everything_else_through(hole_scene):
+    """Tree 0 alone: the post plane (no tree) is transparent, so the whole sphere shows, at
+    its exact depth, and nothing else; the full render is nearer or equal everywhere."""
+    renderer, full, _ = hole_scene
+    alone = renderer.render(K, np.eye(4), W, H, tree=0)
+    hit = alone.face >= 0
+    assert np.all(alone.tree[hit] == 0) and np.all(alone.fruit[hit] == 0)
+    assert np.all(alone.tree[~hit] == -1) and np.all(alone.depth[~hit] == 0)
+    (x0, y0, x1, y1), mask = renderer.fruit_mask(0, K, np.eye(4), W, H)
+    np.testing.assert_array_equal(hit[y0:y1, x0:x1], mask)
+    assert hit.sum() == mask.sum()
+    np.testing.assert_allclose(alone.depth[H // 2, W // 2], SPHERE_Z - RADIUS, atol=1e-3)
+    both = hit & (full.face >= 0)
+    assert np.all(full.depth[both] <= alone.depth[both] + 1e-6)
+    seen = full.fruit == 0  # where the full render sees the fruit, both agree exactly
+    np.testing.assert_array_equal(alone.depth[seen], full.depth[seen])
+    with pytest.raises(ValueError, match="no tree 3"):
+        renderer.render(K, np.eye(4), W, H, tree=3)
