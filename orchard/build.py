@@ -76,7 +76,8 @@ def default_config() -> ml_collections.ConfigDict:
     return c
 
 
-def _trees_by_split(trees) -> dict:
+def trees_by_split(trees) -> dict:
+    """{split: [tree ids]} of tree boxes, every split of annotations.SPLITS present."""
     out = {s: [] for s in ann.SPLITS}
     for t in trees:
         out[t.split].append(int(t.id))
@@ -184,7 +185,7 @@ def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Pa
     cams = scene_io.cameras(scene)
     bar = ProgressBar(len(cams))
     with DatasetWriter(out, "original", "original", config.to_dict(),
-                       _trees_by_split(trees)) as writer:  # fmt: skip
+                       trees_by_split(trees)) as writer:  # fmt: skip
         for i, (name, photo_cam, image) in enumerate(zip(scene.names, cams, images, strict=True)):
             stem = pathlib.Path(name).stem
             for suffix, cam, patch in _photo_cameras(photo_cam, config.patches):
@@ -217,20 +218,31 @@ def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Pa
     return estimates
 
 
+def orbit_jobs(trees, orbit) -> list[tuple]:
+    """Every orbit view of the rendered dataset: (tree box, view index k, sample id
+    't{tree:02d}_v{k:05d}', cam_from_world [4, 4], K [3, 3], width, height), tree by tree
+    (`views.orbit_cameras` around each box centre)."""
+    jobs = []
+    for t in trees:
+        poses, K, width, height = views.orbit_cameras(t.center, orbit)
+        jobs += [
+            (t, k, f"t{int(t.id):02d}_v{k:05d}", pose, K, width, height)
+            for k, pose in enumerate(poses)
+        ]
+    return jobs
+
+
 def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
     """The dataset of orbit views around every tree, rendered from the tree's splat."""
     mode = _check_depth_mode(config)
     one_render = mode == config.labels.depth_mode and (
         config.masking.alpha_threshold >= config.labels.scene_min_alpha
     )
-    jobs = []
-    for t in trees:
-        poses, K, width, height = views.orbit_cameras(t.center, config.orbit)
-        jobs += [(t, k, pose, K, width, height) for k, pose in enumerate(poses)]
+    jobs = orbit_jobs(trees, config.orbit)
     bar = ProgressBar(len(jobs))
     with DatasetWriter(out, "rendered", "rendered", config.to_dict(),
-                       _trees_by_split(trees)) as writer:  # fmt: skip
-        for j, (t, k, pose, K, width, height) in enumerate(jobs):
+                       trees_by_split(trees)) as writer:  # fmt: skip
+        for j, (t, k, sample_id, pose, K, width, height) in enumerate(jobs):
             tid = int(t.id)
             cam = Camera(jnp.asarray(K, jnp.float32), jnp.asarray(pose, jnp.float32), width, height)
             # Image, depth and labels from one render where the labels' depth is the image's
@@ -247,7 +259,7 @@ def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
             depth = np.where(np.asarray(alpha) >= config.masking.alpha_threshold, depth, 0.0)
             lab = labels.image_labels(fruits, cam, sd, config.labels)
             writer.add(
-                f"t{tid:02d}_v{k:05d}", t.split, tid, "rendered", _to_uint8(rgb), depth,
+                sample_id, t.split, tid, "rendered", _to_uint8(rgb), depth,
                 K, pose, lab.select(lab.tree == tid), origin=f"tree {tid} view {k}",
             )  # fmt: skip
             bar.update(j + 1, stage="orbit views")
@@ -297,7 +309,7 @@ def build_datasets(config, out) -> dict:
     timings["annotations_s"] = time.perf_counter() - t0
 
     summary = dict(num_annotations=len(clouds))
-    truth = read_truth(scene_dir) if config.annotations.source == "simulate" else None
+    truth = read_truth(scene_dir) if report else None
     if config.original:
         t0 = time.perf_counter()
         estimates = build_original(config, scene, splat, fruits, trees, tree_gs,

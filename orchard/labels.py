@@ -235,7 +235,7 @@ def image_labels(fruits: Fruits, camera: Camera, scene: occlusion.SceneDepth, co
     boxes = geometry.transform_boxes(fruits.boxes.take(idx), pose)
     axis = boxes.axes
     pitch, yaw = geometry.pitch_yaw_from_axis(axis)
-    calyx_uv, calyx_visible = _calyx(fruits.calyx[idx], pose, K, camera, scene, config)
+    calyx_uv, calyx_visible = calyx_pixels(fruits.calyx[idx], pose, K, camera, scene.depth, config)
     return Labels(
         fruit_id=fruits.ids[idx],
         tree=fruits.trees[idx],
@@ -270,8 +270,10 @@ def _point_boxes(points_cam, fruit, n: int, K, camera: Camera, near: float = 1e-
     return np.where(np.isfinite(lo[:, :1]), box, np.nan)
 
 
-def _calyx(calyx_world, pose, K, camera: Camera, scene: occlusion.SceneDepth, config):
-    """calyx_uv [L, 2] and calyx_visible [L] (see the module docstring)."""
+def calyx_pixels(calyx_world, pose, K, camera, depth, config):
+    """calyx_uv [L, 2] and calyx_visible [L] of calyx points [L, 3] (world) in an image (see
+    the module docstring). camera: anything with width and height; depth: [H, W] the image's
+    depth (inf where nothing is seen); config: near_m, depth_tolerance_m."""
     c = calyx_world @ pose[:3, :3].T + pose[:3, 3]
     z = c[:, 2]
     zs = np.where(z > config.near_m, z, 1.0)
@@ -279,6 +281,6 @@ def _calyx(calyx_world, pose, K, camera: Camera, scene: occlusion.SceneDepth, co
     col, row = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
     inside = (z > config.near_m) & (col >= 0) & (col < camera.width)
     inside &= (row >= 0) & (row < camera.height)
-    full = scene.depth[np.clip(row, 0, camera.height - 1), np.clip(col, 0, camera.width - 1)]
+    full = depth[np.clip(row, 0, camera.height - 1), np.clip(col, 0, camera.width - 1)]
     visible = inside & (z - full <= config.depth_tolerance_m)
     return uv, visible

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from configs import build_dataset
-from orchard import truth_views, views
+from orchard import occlusion, truth_views, views
 from orchard.dataset import read_dataset
 from tests import hole_scene as scenes
 from tests.hole_scene import HOLE, PLANE_Z, RADIUS, SPHERE_Z, F, H, K, W
@@ -22,7 +22,7 @@ def test_truth_labels_of_the_sphere_behind_the_hole(hole_scene):
     rate; its box, axis and calyx are the truth's in the (identity) camera frame; alone (tree 0
     only: the post is transparent) it reads unoccluded."""
     renderer, full, photo = hole_scene
-    lab = truth_views.truth_labels(renderer, full, photo, [0], 0.015)
+    lab = truth_views.truth_labels(renderer, full, photo, [0], occlusion.default_config())
     assert len(lab) == 1
     rho = F * RADIUS / np.sqrt(SPHERE_Z**2 - RADIUS**2)
     u, v = np.meshgrid(np.arange(W) + 0.5 - W / 2, np.arange(H) + 0.5 - H / 2)
@@ -40,7 +40,7 @@ def test_truth_labels_of_the_sphere_behind_the_hole(hole_scene):
     x0, y0, x1, y1 = lab.bbox2d[0]
     assert x1 - x0 == y1 - y0 == 2 * int(np.ceil(rho - 0.5))
     alone = renderer.render(K, np.eye(4), W, H, tree=0)
-    lab = truth_views.truth_labels(renderer, alone, photo, [0], 0.015)
+    lab = truth_views.truth_labels(renderer, alone, photo, [0], occlusion.default_config())
     assert lab.occlusion[0] == 0.0 and lab.calyx_visible[0]
 
 
