@@ -51,6 +51,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             sa_channels=((8, 8), (8, 16), (16, 16)), fp_channels=(16, 8),
             image_channels=(8, 8), image_strides=(2, 1), image_groups=2, head_channels=8,
         )  # fmt: skip
+        c.data.source_size = (48, 64)
+        c.model.refine.update(
+            patch_px=8, channels=(8, 8), strides=(2, 2), groups=2, hidden=8, max_proposals=4
+        )
         c.post.update(score_threshold=0.0, pre_nms_topk=16, max_detections=8)  # detects at once
         c.max_steps = 6
         c.optimizer.warmup_steps = 2

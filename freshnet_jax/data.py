@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import zlib
 from collections.abc import Iterator
 
@@ -38,6 +39,9 @@ BATCH_FIELDS = (
     "gt_calyx_visible",
     "neighbors",
     "interp",
+    "source_rgb",
+    "source_depth",
+    "K_source",
 )
 
 
@@ -63,6 +67,9 @@ class Batch:
         Level-l centres are the first N_l points (points are in random order, valid first).
       interp: tuple over l = 1..L-1 of [B, N_l, 3] int32: the 3 nearest level-(l + 1) centres
         of each level-l centre (feature propagation).
+      source_rgb: [B, Hs, Ws, 3] uint8, source_depth: [B, Hs, Ws] float32 metres (0 = none),
+        K_source: [B, 3, 3]: the RGB-D at full resolution on a config.data.source_size canvas
+        (`_source`), which the refiner crops (model.refine.enabled; None otherwise).
     """
 
     points: jax.Array
@@ -78,6 +85,9 @@ class Batch:
     gt_calyx_visible: jax.Array
     neighbors: tuple
     interp: tuple
+    source_rgb: jax.Array | None = None
+    source_depth: jax.Array | None = None
+    K_source: jax.Array | None = None
 
 
 def backproject(depth, K, rgb=None, min_depth=0.0, max_depth=np.inf):
@@ -162,13 +172,37 @@ def _pad_labels(labels, max_labels: int) -> dict:
     return out
 
 
+def _source(rgb, depth, K, size) -> dict:
+    """The refiner's RGB-D: the image at its own resolution in the top-left corner of a
+    size = (Hs, Ws) canvas (shrunk to fit, keeping its aspect, only when larger), zeros around
+    it (no depth there). -> dict(source_rgb, source_depth, K_source)."""
+    hs, ws = size
+    h, w = depth.shape
+    scale = min(1.0, hs / h, ws / w)
+    if scale < 1.0:
+        wn, hn = max(1, round(w * scale)), max(1, round(h * scale))
+        rgb = cv2.resize(rgb, (wn, hn), interpolation=cv2.INTER_AREA)
+        depth = cv2.resize(depth.astype(np.float32), (wn, hn), interpolation=cv2.INTER_NEAREST)
+        K = np.diag([wn / w, hn / h, 1.0]) @ K
+        h, w = hn, wn
+    out = dict(
+        source_rgb=np.zeros((hs, ws, 3), np.uint8),
+        source_depth=np.zeros((hs, ws), np.float32),
+        K_source=np.asarray(K, np.float32),
+    )
+    out["source_rgb"][:h, :w] = rgb
+    out["source_depth"][:h, :w] = depth
+    return out
+
+
 def load_sample(dataset, sample, config) -> dict:
     """One sample as a dict of numpy arrays (unbatched; keys = BATCH_FIELDS, shapes of `Batch`
     without B). Points: `config.data.num_points` pixels drawn without replacement, in random
     order, from those with depth in [min_depth_m, max_depth_m] (a fixed draw per sample id and
     config.data.seed; padded at the end with invalid points when there are fewer); their
-    `neighborhoods`. Labels: read with the occlusion limit config.data.max_occlusion (None or
-    1.0 keeps all), then padded to config.data.max_labels."""
+    `neighborhoods`. The refiner's source RGB-D when model.refine.enabled. Labels: read with
+    the occlusion limit config.data.max_occlusion (None or 1.0 keeps all), then padded to
+    config.data.max_labels."""
     dc = config.data
     rgb = dataset.image(sample)
     depth = dataset.depth(sample)
@@ -192,6 +226,9 @@ def load_sample(dataset, sample, config) -> dict:
 
     labels = dataset.labels(sample, dc.max_occlusion)
     out = dict(points=points, point_valid=point_valid, image=image)
+    out.update(source_rgb=None, source_depth=None, K_source=None)
+    if config.model.refine.enabled:
+        out.update(_source(rgb, depth, K, dc.source_size))
     out.update(neighborhoods(points[:, :3], point_valid, config))
     out["K_image"] = K_image.astype(np.float32)
     out.update(_pad_labels(labels, dc.max_labels))
@@ -203,14 +240,14 @@ def _rotation_z(angle: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _warp_image(image, H):
-    """image [Hi, Wi, 3] resampled so that the pixel at continuous position H @ x (pixel
-    centres at +0.5) shows what was at x; H is an affine 3x3."""
+def _warp_image(image, H, interpolation=cv2.INTER_LINEAR):
+    """image [Hi, Wi, ...] resampled so that the pixel at continuous position H @ x (pixel
+    centres at +0.5) shows what was at x; H is an affine 3x3. Outside: zeros."""
     to_cv = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1.0]])
     M = to_cv @ H @ np.linalg.inv(to_cv)
     hi, wi = image.shape[:2]
     return cv2.warpAffine(
-        image, M[:2], (wi, hi), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+        image, M[:2], (wi, hi), flags=interpolation, borderMode=cv2.BORDER_CONSTANT
     )
 
 
@@ -224,8 +261,9 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     the reflected axis first); scaling about the camera centre by U(scale_min, scale_max)
     (points, centres and sizes scale, the image is unchanged since projections are); Gaussian
     xyz jitter of jitter_m; brightness scaling U(1 - b, 1 + b) of point colours and image.
-    Point order, and so `neighborhoods`, is preserved. Returns a new dict; the input is not
-    modified.
+    The refiner's source RGB-D, when present, is warped and mirrored as the image (depth by
+    nearest neighbour) and its depths scaled. Point order, and so `neighborhoods`, is
+    preserved. Returns a new dict; the input is not modified.
     """
     ac = config.augment
     out = dict(sample)
@@ -238,20 +276,29 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     axis = out["gt_axis"].astype(np.float64)
     size = out["gt_size"].astype(np.float64)
     image = out["image"]
+    source = sample.get("source_rgb") is not None
+    if source:
+        Ks = out["K_source"].astype(np.float64)
+        src_rgb, src_depth = out["source_rgb"], out["source_depth"]
 
     if ac.rotate_deg > 0:
         R = _rotation_z(np.radians(rng.uniform(-ac.rotate_deg, ac.rotate_deg)))
         xyz, center, axis = xyz @ R.T, center @ R.T, axis @ R.T
         rot = np.einsum("ij,mjk->mik", R, rot)
         image = _warp_image(image, K @ R @ np.linalg.inv(K))
+        if source:
+            Hs = Ks @ R @ np.linalg.inv(Ks)
+            src_rgb = _warp_image(src_rgb, Hs)
+            src_depth = _warp_image(src_depth, Hs, cv2.INTER_NEAREST)
     if rng.uniform() < ac.flip_prob:
         S = np.diag([-1.0, 1.0, 1.0])
         xyz, center, axis = xyz @ S, center @ S, axis @ S
         rot = np.einsum("ij,mjk->mik", S, rot) * np.array([1.0, 1.0, -1.0])
         image = image[:, ::-1].copy()
-        K = K.copy()
-        K[0, 2] = image.shape[1] - K[0, 2]
-        K[0, 1] = -K[0, 1]
+        K = _mirrored_K(K, image.shape[1])
+        if source:
+            src_rgb, src_depth = src_rgb[:, ::-1].copy(), src_depth[:, ::-1].copy()
+            Ks = _mirrored_K(Ks, src_rgb.shape[1])
     scale = rng.uniform(ac.scale_min, ac.scale_max)
     xyz, center, size = xyz * scale, center * scale, size * scale
     if ac.jitter_m > 0:
@@ -265,7 +312,19 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     out["K_image"] = K.astype(np.float32)
     out["gt_center"], out["gt_rotation"] = center.astype(np.float32), rot.astype(np.float32)
     out["gt_axis"], out["gt_size"] = axis.astype(np.float32), size.astype(np.float32)
+    if source:
+        out["source_rgb"] = np.clip(src_rgb * gain, 0, 255).astype(np.uint8)
+        out["source_depth"] = (src_depth * scale).astype(np.float32)
+        out["K_source"] = Ks.astype(np.float32)
     return out
+
+
+def _mirrored_K(K, width: int):
+    """Intrinsics of the image mirrored left-right (x -> -x in the camera frame)."""
+    K = K.copy()
+    K[0, 2] = width - K[0, 2]
+    K[0, 1] = -K[0, 1]
+    return K
 
 
 _augment_sample = augment  # `batches` takes a flag named `augment`.
@@ -274,7 +333,10 @@ _augment_sample = augment  # `batches` takes a flag named `augment`.
 def collate(samples: list[dict]) -> Batch:
     """Stacks sample dicts (keys = BATCH_FIELDS) into a numpy `Batch`."""
     return Batch(
-        **{k: jax.tree.map(lambda *a: np.stack(a), *[s[k] for s in samples]) for k in BATCH_FIELDS}
+        **{
+            k: jax.tree.map(lambda *a: np.stack(a), *[s.get(k) for s in samples])
+            for k in BATCH_FIELDS
+        }
     )
 
 
@@ -287,7 +349,12 @@ def _cached_sample(dataset, sample, config) -> dict:
         str(getattr(dataset, "path", id(dataset))),
         str(sample.id),
         json.dumps(
-            [config.data.to_dict(), config.model.sa_centers, config.model.sa_neighbors],
+            [
+                config.data.to_dict(),
+                config.model.sa_centers,
+                config.model.sa_neighbors,
+                config.model.refine.enabled,
+            ],
             sort_keys=True,
             default=str,
         ),
@@ -313,7 +380,7 @@ def batches(
     dataset: an `orchard.dataset.Dataset` or a path to read with `read_dataset`. seed drives the
     shuffle and the augmentation. Without drop_remainder the last, smaller batch is yielded too.
     """
-    if not hasattr(dataset, "split"):
+    if isinstance(dataset, str | os.PathLike):  # (a str has a .split method of its own)
         from orchard.dataset import read_dataset
 
         dataset = read_dataset(dataset)

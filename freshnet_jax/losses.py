@@ -11,6 +11,10 @@ Box loss: DIoU of the predicted box given the true box's orientation, i.e. the c
 difference expressed in the true box's frame and the sizes along the same axes; orientation is
 learnt by the axis loss alone: 1 - cos(predicted, true axis), or 1 - |cos| when the stem
 direction is treated as symmetric (config.loss.axis_loss = 'abs_cos').
+
+Second stage (model.refine.enabled): the refined boxes at the proposals (`refine_proposals`,
+the first max_proposals labels' centres moved at random) take the same DIoU and axis losses
+against the labels they were drawn from, over those inside the occlusion limit.
 """
 
 from __future__ import annotations
@@ -71,6 +75,36 @@ def _take(x, idx):
     return jax.vmap(lambda a, i: a[i])(x, idx)
 
 
+def refine_proposals(batch, key, config):
+    """[B, R, 3] training proposals of the refiner: the first R = model.refine.max_proposals
+    label centres plus N(0, proposal_noise_m) per coordinate (padding slots included; the loss
+    masks them)."""
+    rc = config.model.refine
+    centers = batch.gt_center[:, : rc.max_proposals]
+    return centers + rc.proposal_noise_m * jax.random.normal(key, centers.shape)
+
+
+def _refine_terms(refined, batch, include, kind: str):
+    """(box loss, axis loss, centre error m, axis error deg) of `model.Refined` [B, R] against
+    the first R labels, averaged over those in `include` [B, M]."""
+    r = refined.centers.shape[1]
+    inc = include[:, :r]
+    norm = jnp.maximum(jnp.sum(inc), 1).astype(jnp.float32)
+    mean = lambda x: jnp.sum(jnp.where(inc, x, 0.0)) / norm  # noqa: E731
+    delta = jnp.einsum(
+        "bmji,bmj->bmi", batch.gt_rotation[:, :r], refined.centers - batch.gt_center[:, :r]
+    )
+    diou = aligned_diou_loss(delta, jnp.exp(refined.log_size), batch.gt_size[:, :r])
+    true_axis = batch.gt_axis[:, :r]
+    cos = jnp.clip(jnp.sum(refined.axis * true_axis, -1), -1.0, 1.0)
+    return (
+        mean(diou),
+        mean(axis_loss(refined.axis, true_axis, kind)),
+        mean(jnp.sqrt(jnp.sum(delta**2, -1) + 1e-12)),
+        mean(jnp.degrees(jnp.arccos(cos))),
+    )
+
+
 def loss_fn(outputs, batch, occlusion_limit, config):
     """outputs: model.Outputs; batch: data.Batch; occlusion_limit: scalar (may be traced)
     -> (loss scalar, metrics dict of scalars). Weights and options under config.loss."""
@@ -120,4 +154,13 @@ def loss_fn(outputs, batch, occlusion_limit, config):
         "center_error_m": jnp.sum(jnp.where(positive, jnp.sqrt(jnp.sum(delta**2, -1) + 1e-12), 0.0))
         / norm,
     }
+    if outputs.refined is not None:
+        r_box, r_axis, r_center, r_angle = _refine_terms(
+            outputs.refined, batch, include, lc.axis_loss
+        )
+        loss = loss + lc.refine_box_weight * r_box + lc.refine_axis_weight * r_axis
+        metrics.update({
+            "loss": loss, "loss/refine_box": r_box, "loss/refine_axis": r_axis,
+            "refine_center_error_m": r_center, "refine_axis_error_deg": r_angle,
+        })  # fmt: skip
     return loss, metrics

@@ -21,6 +21,12 @@ are static. Normalisation is LayerNorm (points) and GroupNorm (image): no mutabl
 
 The image branch is a small CNN trained end to end; `save_image_branch` / `load_image_branch`
 move its parameters in and out (pretrained weights, when someone has them).
+
+Second stage (model.refine.enabled; not in FRESHNet): `PatchRefiner` crops a metric RGB-D patch
+around each proposal from the full-resolution image (`crop_patches`; the batch's source_*
+fields) and predicts the box and axis again from it. Training proposals are label centres
+moved at random (`losses.refine_proposals`); at inference the first stage's candidates are
+refined before NMS (`train.make_forward`, `postprocess.with_refined`).
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ def default_model_config() -> ml_collections.ConfigDict:
         min_depth_m=0.2,
         max_depth_m=5.0,
         image_size=(128, 192),  # (Hi, Wi) of the image branch input.
+        source_size=(400, 600),  # (Hs, Ws) canvas of the full-resolution RGB-D the refiner crops.
         max_labels=48,
         max_occlusion=1.0,  # applied when reading; the training limit is a loss mask.
         batch_size=8,
@@ -72,6 +79,21 @@ def default_model_config() -> ml_collections.ConfigDict:
         offset_scale_m=0.05,
         size_prior_m=0.075,
         prior_prob=0.01,
+        # Second stage: an RGB-D patch of patch_m x patch_m metres around each proposal centre,
+        # cropped from the data.source_size canvas at patch_px x patch_px, a CNN -> centre, size,
+        # axis (`PatchRefiner`). Trained on the max_proposals least occluded labels of a sample,
+        # their true centres moved by N(0, proposal_noise_m) per coordinate.
+        refine=dict(
+            enabled=True,
+            patch_m=0.16,
+            patch_px=32,
+            channels=(32, 48, 64, 96),
+            strides=(1, 2, 2, 2),
+            groups=4,
+            hidden=128,
+            max_proposals=32,
+            proposal_noise_m=0.01,
+        ),
     )
     c.loss = dict(
         objectness_weight=1.0,
@@ -83,6 +105,8 @@ def default_model_config() -> ml_collections.ConfigDict:
         assign_k=4,
         assign_radius_m=0.12,
         ignore_excluded=True,  # locations of fruits over the occlusion limit: no objectness.
+        refine_box_weight=1.0,  # model.refine: DIoU and axis loss of the refined boxes.
+        refine_axis_weight=1.0,
     )
     c.post = dict(
         score_threshold=0.3,
@@ -100,13 +124,26 @@ class Outputs:
 
     locations: [B, Q, 3] camera frame; location_valid: [B, Q] bool; objectness: [B, Q] logits;
     center_offset: [B, Q, 3] metres (box centre = location + offset); log_size: [B, Q, 3] log
-    full extents (metres) along the box axes; axis: [B, Q, 3] unit fruit axis.
+    full extents (metres) along the box axes; axis: [B, Q, 3] unit fruit axis. refined: the
+    second stage's boxes at the proposals `FreshNet` was given (None without).
     """
 
     locations: jax.Array
     location_valid: jax.Array
     objectness: jax.Array
     center_offset: jax.Array
+    log_size: jax.Array
+    axis: jax.Array
+    refined: Refined | None = None
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Refined:
+    """The refiner's boxes at R proposals per sample. centers: [B, R, 3] camera frame;
+    log_size: [B, R, 3] log full extents; axis: [B, R, 3] unit fruit axis."""
+
+    centers: jax.Array
     log_size: jax.Array
     axis: jax.Array
 
@@ -256,14 +293,116 @@ class ImageBranch(nn.Module):
         return x
 
 
+class BoxHead(nn.Module):
+    """Box and axis from features: centre offset (zero at init, in units of offset_scale_m),
+    log full size (log size_prior_m at init) and the unit fruit axis. h: [..., C] ->
+    (offset [..., 3] metres, log_size [..., 3], axis [..., 3])."""
+
+    offset_scale_m: float
+    size_prior_m: float
+
+    @nn.compact
+    def __call__(self, h):
+        offset = nn.Dense(3, kernel_init=nn.initializers.zeros)(h) * self.offset_scale_m
+        log_size = nn.Dense(
+            3,
+            kernel_init=nn.initializers.zeros,
+            bias_init=nn.initializers.constant(np.log(self.size_prior_m)),
+        )(h)
+        axis = nn.Dense(3)(h)
+        axis = axis / jnp.sqrt(jnp.sum(axis**2, -1, keepdims=True) + 1e-12)
+        return offset, log_size, axis
+
+
+def crop_patches(rgb, depth, K, centers, patch_m: float, patch_px: int):
+    """RGB-D patches around 3D centres, for one sample.
+
+    rgb: [Hs, Ws, 3] uint8 (or float in [0, 255]); depth: [Hs, Ws] metres (0 = none); K: [3, 3]
+    of that image; centers: [R, 3] camera frame. -> [R, P, P, 7] with P = patch_px: a square of
+    patch_m x patch_m metres facing the camera at each centre, sampled on a P x P grid of
+    pixel positions (bilinear colour, nearest depth): colour - 0.5, the back-projected point
+    minus the centre in units of patch_m / 2 (clipped to +-2), and depth validity; zeros where
+    the grid leaves the image or has no depth (colour zero only outside the image).
+    """
+    r, p = centers.shape[0], patch_px
+    h, w = depth.shape
+    z = jnp.maximum(centers[:, 2], 0.05)
+    uv = project(centers, K)
+    g = (jnp.arange(p) + 0.5) / p * 2.0 - 1.0
+    u = uv[:, 0, None, None] + g[None, None, :] * (0.5 * patch_m * K[0, 0] / z)[:, None, None]
+    v = uv[:, 1, None, None] + g[None, :, None] * (0.5 * patch_m * K[1, 1] / z)[:, None, None]
+    q = jnp.stack(jnp.broadcast_arrays(u, v), axis=-1).reshape(-1, 2)  # [R P P, 2]
+    colour, inside = sample_image(rgb.astype(jnp.float32) / 255.0, q, 1)
+    iu = jnp.clip(jnp.floor(q[:, 0]).astype(jnp.int32), 0, w - 1)
+    iv = jnp.clip(jnp.floor(q[:, 1]).astype(jnp.int32), 0, h - 1)
+    inside &= (q[:, 0] < w) & (q[:, 1] < h)
+    d = jnp.where(inside, depth[iv, iu], 0.0)
+    valid = d > 0
+    y = (q[:, 1] - K[1, 2]) / K[1, 1]
+    x = (q[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    xyz = jnp.stack([x * d, y * d, d], axis=-1).reshape(r, p, p, 3)
+    rel = jnp.clip((xyz - centers[:, None, None]) / (0.5 * patch_m), -2.0, 2.0)
+    valid = valid.reshape(r, p, p, 1)
+    colour = jnp.where(inside[:, None], colour - 0.5, 0.0).reshape(r, p, p, 3)
+    return jnp.concatenate([colour, jnp.where(valid, rel, 0.0), valid.astype(jnp.float32)], -1)
+
+
+class PatchRefiner(nn.Module):
+    """Second stage: a CNN over the RGB-D patch at each proposal (`crop_patches`) -> its box.
+
+    The patch is image-aligned, so the unit ray to the proposal joins the flattened CNN
+    features before the heads (the camera-frame axis of a fruit seen off-centre differs from
+    one seen in the middle by the ray's angle). config: model.refine; size_prior_m: the log
+    size head's initial value."""
+
+    config: ml_collections.ConfigDict
+    size_prior_m: float
+
+    @nn.compact
+    def __call__(self, source_rgb, source_depth, K_source, centers) -> Refined:
+        """source_rgb: [B, Hs, Ws, 3]; source_depth: [B, Hs, Ws]; K_source: [B, 3, 3];
+        centers: [B, R, 3] proposals (no gradient flows into them) -> Refined [B, R, ...]."""
+        rc = self.config
+        centers = jax.lax.stop_gradient(centers)
+        b, r = centers.shape[:2]
+        patches = jax.vmap(lambda *a: crop_patches(*a, rc.patch_m, rc.patch_px))(
+            source_rgb, source_depth, K_source, centers
+        )
+        x = patches.reshape((b * r,) + patches.shape[2:])
+        for i, (c, s) in enumerate(zip(rc.channels, rc.strides, strict=True)):
+            x = Conv3x3(c, s, name=f"Conv_{i}")(x)
+            x = nn.relu(nn.GroupNorm(num_groups=rc.groups)(x))
+        ray = centers / jnp.sqrt(jnp.sum(centers**2, -1, keepdims=True) + 1e-12)
+        h = jnp.concatenate([x.reshape(b, r, -1), ray], axis=-1)
+        h = MLP((rc.hidden, rc.hidden))(h)
+        offset, log_size, axis = BoxHead(rc.patch_m / 4, self.size_prior_m)(h)
+        return Refined(centers=centers + offset, log_size=log_size, axis=axis)
+
+
+def refine(config, params, batch, centers) -> Refined:
+    """The refiner of a FreshNet's `params` (its 'params' collection) at `centers` [B, R, 3]
+    of `batch` (a `data.Batch` with its source_* fields): what `FreshNet(config)(batch,
+    proposals=centers).refined` computes, without the first stage."""
+    mc = config.model
+    return PatchRefiner(mc.refine, mc.size_prior_m).apply(
+        {"params": params["refiner"]},
+        batch.source_rgb,
+        batch.source_depth,
+        batch.K_source,
+        centers,
+    )
+
+
 class FreshNet(nn.Module):
     """FreshNet. `config` is `default_model_config()` (or a config embedding it); fields under
-    config.model. __call__(batch: data.Batch, train: bool) -> Outputs with Q = sa_centers[0]."""
+    config.model. __call__(batch: data.Batch, train: bool, proposals [B, R, 3] or None) ->
+    Outputs with Q = sa_centers[0], and `refined` at the proposals when model.refine.enabled
+    (initialising, the first max_proposals label centres stand in for them)."""
 
     config: ml_collections.ConfigDict
 
     @nn.compact
-    def __call__(self, batch, train: bool = False) -> Outputs:
+    def __call__(self, batch, train: bool = False, proposals=None) -> Outputs:
         del train  # no dropout or batch statistics.
         mc = self.config.model
         xyz, rgb = batch.points[..., :3], batch.points[..., 3:]
@@ -310,14 +449,15 @@ class FreshNet(nn.Module):
         h = MLP((mc.head_channels, mc.head_channels))(h)
         prior = -np.log((1.0 - mc.prior_prob) / mc.prior_prob)
         objectness = nn.Dense(1, bias_init=nn.initializers.constant(prior))(h)[..., 0]
-        offset = nn.Dense(3, kernel_init=nn.initializers.zeros)(h) * mc.offset_scale_m
-        log_size = nn.Dense(
-            3,
-            kernel_init=nn.initializers.zeros,
-            bias_init=nn.initializers.constant(np.log(mc.size_prior_m)),
-        )(h)
-        axis = nn.Dense(3)(h)
-        axis = axis / jnp.sqrt(jnp.sum(axis**2, -1, keepdims=True) + 1e-12)
+        offset, log_size, axis = BoxHead(mc.offset_scale_m, mc.size_prior_m)(h)
+        refined = None
+        if mc.refine.enabled:
+            if proposals is None and self.is_initializing():
+                proposals = batch.gt_center[:, : mc.refine.max_proposals]
+            if proposals is not None:
+                refined = PatchRefiner(mc.refine, mc.size_prior_m, name="refiner")(
+                    batch.source_rgb, batch.source_depth, batch.K_source, proposals
+                )
         return Outputs(
             locations=up_xyz,
             location_valid=up_valid,
@@ -325,6 +465,7 @@ class FreshNet(nn.Module):
             center_offset=offset,
             log_size=log_size,
             axis=axis,
+            refined=refined,
         )
 
 

@@ -1,9 +1,9 @@
 """FreshNet decoding: per-location predictions -> oriented boxes, jit-able 3D NMS.
 
-Static shapes throughout: the pre_nms_topk highest-scoring valid locations are kept, greedy NMS
-runs over them with `lax.fori_loop` using the exact oriented 3D IoU
-(`freshnet_jax.geometry.iou_3d`), and the max_detections best survivors are returned with a
-validity mask.
+Static shapes throughout: the pre_nms_topk highest-scoring valid locations are kept
+(`candidates`; the refiner may replace their boxes, `with_refined`), greedy NMS runs over them
+with `lax.fori_loop` using the exact oriented 3D IoU (`freshnet_jax.geometry.iou_3d`), and the
+max_detections best survivors are returned with a validity mask (`suppress`).
 """
 
 from __future__ import annotations
@@ -68,21 +68,39 @@ def boxes_from_outputs(outputs):
     return centers, sizes, rotations, rotations[..., :, 0]
 
 
-def decode(outputs, config, iou_fn=None) -> Detections:
-    """model.Outputs -> Detections with D = config.post.max_detections (jit-able; config is
-    static). Scores are sigmoid(objectness); candidates need score >= post.score_threshold."""
+def candidates(outputs, config) -> Detections:
+    """model.Outputs -> the K = min(post.pre_nms_topk, Q) highest-scoring locations as
+    Detections [B, K] (sorted by score; valid: score >= post.score_threshold at a valid
+    location). Scores are sigmoid(objectness)."""
     pc = config.post
     centers, sizes, rotations, axes = boxes_from_outputs(outputs)
     scores = jax.nn.sigmoid(outputs.objectness)
     valid = outputs.location_valid.astype(bool) & (scores >= pc.score_threshold)
-
     k = min(pc.pre_nms_topk, scores.shape[-1])
     top, idx = jax.lax.top_k(jnp.where(valid, scores, -1.0), k)  # [B, K]
-    cand = [_take(x, idx) for x in (centers, sizes, rotations, axes, valid)]
-    keep = greedy_nms(*cand[:3], cand[4], pc.nms_iou, iou_fn)
-    d = min(pc.max_detections, k)
-    _, sel = jax.lax.top_k(jnp.where(keep, top, -1.0), d)  # [B, D]
-    out = [_take(x, sel) for x in cand[:4] + [top, keep]]
+    c, s, r, a, v = [_take(x, idx) for x in (centers, sizes, rotations, axes, valid)]
+    return Detections(centers=c, sizes=s, rotations=r, axes=a, scores=top, valid=v)
+
+
+def with_refined(cand: Detections, refined) -> Detections:
+    """Candidates whose boxes are replaced by the refiner's at their centres (model.Refined
+    [B, K]); scores and validity are kept."""
+    rotations = geometry.rotation_from_axis(refined.axis, xnp=jnp)
+    return dataclasses.replace(
+        cand, centers=refined.centers, sizes=jnp.exp(refined.log_size),
+        rotations=rotations, axes=rotations[..., :, 0],
+    )  # fmt: skip
+
+
+def suppress(cand: Detections, config, iou_fn=None) -> Detections:
+    """Greedy NMS over score-sorted candidates [B, K] -> the config.post.max_detections best
+    survivors as Detections [B, D] (zero-padded, valid False, when D > K)."""
+    pc = config.post
+    keep = greedy_nms(cand.centers, cand.sizes, cand.rotations, cand.valid, pc.nms_iou, iou_fn)
+    d = min(pc.max_detections, keep.shape[-1])
+    _, sel = jax.lax.top_k(jnp.where(keep, cand.scores, -1.0), d)  # [B, D]
+    out = [_take(x, sel) for x in (cand.centers, cand.sizes, cand.rotations, cand.axes)]
+    out += [_take(cand.scores, sel), _take(keep, sel)]
     pad = pc.max_detections - d
     if pad:
         out = [jnp.pad(o, [(0, 0), (0, pad)] + [(0, 0)] * (o.ndim - 2)) for o in out]
@@ -90,6 +108,12 @@ def decode(outputs, config, iou_fn=None) -> Detections:
     return Detections(
         centers=c, sizes=s, rotations=r, axes=a, scores=jnp.where(v, sc, 0.0), valid=v
     )
+
+
+def decode(outputs, config, iou_fn=None) -> Detections:
+    """model.Outputs -> Detections with D = config.post.max_detections (jit-able; config is
+    static): `candidates`, then `suppress`."""
+    return suppress(candidates(outputs, config), config, iou_fn)
 
 
 def _take(x, idx):

@@ -37,7 +37,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from freshnet_jax import data, losses, metrics, postprocess
-from freshnet_jax.model import FreshNet
+from freshnet_jax.model import FreshNet, refine
 from freshnet_jax.train_state import (
     TrainState,
     init_state,
@@ -126,10 +126,15 @@ def make_train_step(model, optimizer, schedule, loss_config, mesh: Mesh):
     def member_step(variables, opt_state, key, step, limit, batch):
         rest = {k: v for k, v in variables.items() if k != "params"}
 
+        step_key = jax.random.fold_in(key, step)
+        proposals = None
+        if loss_config.model.refine.enabled:
+            proposals = losses.refine_proposals(batch, jax.random.fold_in(step_key, 1), loss_config)
+
         def loss_of(params):
             outputs, new_rest = model.apply(
-                {"params": params, **rest}, batch, train=True,
-                rngs={"dropout": jax.random.fold_in(key, step)}, mutable=list(rest),
+                {"params": params, **rest}, batch, train=True, proposals=proposals,
+                rngs={"dropout": step_key}, mutable=list(rest),
             )  # fmt: skip
             loss, aux = losses.loss_fn(outputs, batch, limit, loss_config)
             return loss, (aux, new_rest)
@@ -160,14 +165,21 @@ def make_train_step(model, optimizer, schedule, loss_config, mesh: Mesh):
 
 
 def make_forward(model, config):
-    """Jitted (stacked variables [M, ...], batch) -> `postprocess.Detections` [M, B, ...]."""
+    """Jitted (stacked variables [M, ...], batch) -> `postprocess.Detections` [M, B, ...]: the
+    first stage's candidates, their boxes refined where model.refine.enabled, then NMS."""
+
+    def member_candidates(v, batch):
+        cand = postprocess.candidates(model.apply(v, batch, train=False), config)
+        if config.model.refine.enabled:
+            cand = postprocess.with_refined(cand, refine(config, v["params"], batch, cand.centers))
+        return cand
 
     def forward(variables, batch):
-        outputs = jax.vmap(lambda v: model.apply(v, batch, train=False))(variables)
-        # Decode members and samples as one batch: the IoU of the NMS is much slower under vmap.
-        m, b = jax.tree.leaves(outputs)[0].shape[:2]
-        flat = jax.tree.map(lambda x: x.reshape((m * b,) + x.shape[2:]), outputs)
-        det = postprocess.decode(flat, config)
+        cand = jax.vmap(member_candidates, in_axes=(0, None))(variables, batch)
+        # NMS over members and samples as one batch: the IoU is much slower under vmap.
+        m, b = cand.scores.shape[:2]
+        flat = jax.tree.map(lambda x: x.reshape((m * b,) + x.shape[2:]), cand)
+        det = postprocess.suppress(flat, config)
         return jax.tree.map(lambda x: x.reshape((m, b) + x.shape[1:]), det)
 
     return jax.jit(forward)

@@ -14,6 +14,7 @@ def small_config():
     c = default_model_config()
     c.data.update(num_points=40, image_size=(3, 4), max_labels=3, max_depth_m=10.0)
     c.model.update(sa_centers=(16, 8, 4), sa_neighbors=(4, 4, 2))
+    c.model.refine.enabled = False
     return c
 
 
@@ -127,6 +128,63 @@ def test_augment_keeps_points_in_boxes_axes_at_calyces_and_image_consistent(flip
     assert np.array_equal(out["gt_valid"], sample["gt_valid"])
 
 
+@pytest.mark.parametrize("flip_prob", [0.0, 1.0])
+def test_augment_moves_the_refiners_source_with_the_points(flip_prob):
+    """Points back-projected from a smooth depth image stay where the augmented source RGB-D
+    shows them: its depth at their projection is their z, its colour their colour."""
+    c = default_model_config()
+    c.augment.update(
+        rotate_deg=30.0, flip_prob=flip_prob, scale_min=0.8, scale_max=1.2, jitter_m=0.0,
+        brightness=0.0,
+    )  # fmt: skip
+    hs, ws = 50, 70
+    Ks = np.array([[60.0, 0.0, 36.0], [0.0, 58.0, 24.0], [0.0, 0.0, 1.0]])
+    v, u = np.meshgrid(np.arange(hs) + 0.5, np.arange(ws) + 0.5, indexing="ij")
+    depth = (1.5 + 0.2 * np.sin(u / 15.0) + 0.1 * v / hs).astype(np.float32)
+    rgb = np.stack([3 * u, 4 * v, 120 + 0 * u], -1).astype(np.uint8)
+    xyz, colors, _ = data.backproject(depth, Ks, rgb)
+    rng = np.random.default_rng(0)
+    inner = np.flatnonzero(((u > 15) & (u < ws - 15) & (v > 12) & (v < hs - 12)).reshape(-1))
+    pick = rng.choice(inner, 60, replace=False)
+    sample, _, _ = ellipsoid_sample()
+    sample.update(
+        points=np.concatenate([xyz[pick], colors[pick]], 1).astype(np.float32),
+        point_valid=np.ones(60, bool),
+        source_rgb=rgb,
+        source_depth=depth,
+        K_source=Ks.astype(np.float32),
+    )
+    for seed in range(3):
+        out = data.augment(sample, np.random.default_rng(seed), c)
+        p = out["points"][:, :3].astype(np.float64)
+        uv = p @ out["K_source"].astype(np.float64).T
+        uv = uv[:, :2] / uv[:, 2:]
+        iu, iv = np.floor(uv).astype(int).T
+        got = out["source_depth"][iv, iu]
+        # nearest-pixel lookup: within the depth change across one pixel (< 1.5 mm here)
+        np.testing.assert_allclose(got, p[:, 2], atol=0.006 * p[:, 2].max())
+        colour = out["source_rgb"][iv, iu] / 255.0
+        np.testing.assert_allclose(colour, out["points"][:, 3:], atol=0.04)
+
+
+def test_source_canvas_keeps_resolution_and_shrinks_only_larger_images():
+    rng = np.random.default_rng(0)
+    K = np.array([[50.0, 0.0, 20.0], [0.0, 50.0, 15.0], [0.0, 0.0, 1.0]])
+    rgb = rng.integers(0, 255, (30, 40, 3), dtype=np.uint8)
+    depth = rng.uniform(1, 2, (30, 40)).astype(np.float32)
+    s = data._source(rgb, depth, K, (50, 60))
+    np.testing.assert_array_equal(s["source_rgb"][:30, :40], rgb)
+    np.testing.assert_array_equal(s["source_depth"][:30, :40], depth)
+    assert not s["source_rgb"][30:].any() and not s["source_depth"][:, 40:].any()
+    np.testing.assert_allclose(s["K_source"], K)
+    big = data._source(np.repeat(np.repeat(rgb, 2, 0), 2, 1), np.kron(depth, np.ones((2, 2))),
+                       K * [[2], [2], [1]], (40, 90))  # fmt: skip
+    # 60 x 80 into 40 x 90: shrunk by 2/3 to 40 x 53
+    np.testing.assert_allclose(big["K_source"][0], K[0] * 2 * 53 / 80, rtol=1e-6)
+    np.testing.assert_allclose(big["K_source"][1], K[1] * 2 * 40 / 60, rtol=1e-6)
+    assert big["source_depth"][:, :53].all() and not big["source_depth"][:, 53:].any()
+
+
 def test_augment_flip_reflects_x_and_principal_point():
     c = default_model_config()
     c.augment.update(rotate_deg=0.0, flip_prob=1.0, scale_min=1.0, scale_max=1.0)
@@ -170,6 +228,14 @@ def test_load_sample_and_batches(tmp_path):
     np.testing.assert_allclose(s["K_image"][0], K[0] * 0.5, rtol=1e-6)
     np.testing.assert_allclose(s["K_image"][1], K[1] * 0.5, rtol=1e-6)
     np.testing.assert_array_equal(s["gt_valid"], [True, False, False])  # the 0.9 one is read out.
+    assert s["source_rgb"] is None
+    c.model.refine.enabled = True
+    c.data.source_size = (8, 8)
+    r = data.load_sample(ds, ds.sample("s0"), c)
+    h, w = depth.shape
+    assert r["source_rgb"].shape == (8, 8, 3) and r["source_depth"].dtype == np.float32
+    np.testing.assert_allclose(r["source_depth"][:h, :w], depth, atol=1e-3)  # depth PNGs: mm
+    c.model.refine.enabled = False
     c.data.batch_size = 2
     got = list(
         data.batches(ds, "train", c, seed=0, augment=True, shuffle=True, drop_remainder=True)

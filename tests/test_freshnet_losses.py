@@ -8,7 +8,7 @@ import pytest
 from freshnet_jax import losses
 from freshnet_jax.data import Batch
 from freshnet_jax.geometry import rotation_from_axis
-from freshnet_jax.model import Outputs, default_model_config
+from freshnet_jax.model import Outputs, Refined, default_model_config
 
 
 def test_focal_loss_hand_values():
@@ -128,6 +128,46 @@ def test_loss_fn_masks_fruits_over_the_occlusion_limit():
     assert float(loss_bg) > float(loss) + 0.1
     _, m_all = losses.loss_fn(outputs, batch, 1.0, c)
     assert float(m_all["num_positive"]) == 2.0
+
+
+def test_refine_losses_vanish_at_the_truth_and_respect_the_limit():
+    outputs, batch = make_problem()
+    c = loss_config()
+    c.model.refine.update(enabled=True, max_proposals=2)
+    exact = Refined(
+        centers=jnp.asarray(batch.gt_center),
+        log_size=jnp.log(jnp.asarray(batch.gt_size)),
+        axis=jnp.asarray(batch.gt_axis),
+    )
+    base, m0 = losses.loss_fn(outputs, batch, 0.5, c)
+    loss, m = losses.loss_fn(dataclass_replace(outputs, refined=exact), batch, 0.5, c)
+    assert float(m["loss/refine_box"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(m["loss/refine_axis"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(loss) == pytest.approx(float(base), rel=1e-6)
+    # Fruit 1 (60% occluded) is over the 0.5 limit: a wrong box there costs nothing...
+    wrong = np.asarray(exact.centers).copy()
+    wrong[:, 1] += [0.02, 0.0, 0.0]
+    axis = np.asarray(exact.axis).copy()
+    axis[:, 1] = -axis[:, 1]
+    off = Refined(centers=jnp.asarray(wrong), log_size=exact.log_size, axis=jnp.asarray(axis))
+    _, m = losses.loss_fn(dataclass_replace(outputs, refined=off), batch, 0.5, c)
+    assert float(m["loss/refine_box"]) == pytest.approx(0.0, abs=1e-6)
+    # ... and within the limit it is counted, the reversed axis as 1 - cos = 2 (averaged).
+    _, m = losses.loss_fn(dataclass_replace(outputs, refined=off), batch, 1.0, c)
+    assert float(m["refine_center_error_m"]) == pytest.approx(0.01, rel=1e-4)  # (0 + 0.02) / 2
+    assert float(m["loss/refine_axis"]) == pytest.approx(1.0, rel=1e-5)
+    assert float(m["refine_axis_error_deg"]) == pytest.approx(90.0, rel=1e-4)
+    assert float(m["loss/refine_box"]) > 0.1
+
+
+def test_refine_proposals_are_noisy_label_centres():
+    _, batch = make_problem()
+    c = loss_config()
+    c.model.refine.update(enabled=True, max_proposals=1, proposal_noise_m=0.01)
+    p = losses.refine_proposals(batch, jax.random.key(0), c)
+    assert p.shape == (2, 1, 3)
+    d = np.asarray(p) - batch.gt_center[:, :1]
+    assert 0.0 < np.abs(d).max() < 0.05
 
 
 def test_loss_fn_axis_variants():

@@ -24,6 +24,7 @@ def tiny_config(fusion="concat"):
         head_channels=16, fusion=fusion,
     )  # fmt: skip
     c.loss.update(assign_k=3, assign_radius_m=0.15)
+    c.model.refine.enabled = False  # the first stage alone; refine_config() adds the refiner
     return c
 
 
@@ -65,7 +66,22 @@ def scene(rng, config):
     labels.occlusion, labels.calyx_visible = np.zeros(3), np.ones(3, bool)
     s.update(data._pad_labels(labels, dc.max_labels))
     s.update(data.neighborhoods(xyz, s["point_valid"], config))
+    if config.model.refine.enabled:  # the refiner's RGB-D: the image and a z-buffer of the points
+        depth = np.full((hi, wi), np.inf, np.float32)
+        np.minimum.at(depth, (uv[:, 1], uv[:, 0]), xyz[:, 2])
+        s.update(source_rgb=(image * 255).astype(np.uint8), K_source=K.astype(np.float32))
+        s["source_depth"] = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
     return s
+
+
+def refine_config():
+    c = tiny_config()
+    c.data.source_size = c.data.image_size
+    c.model.refine.update(
+        enabled=True, patch_px=8, channels=(8, 8), strides=(2, 2), groups=2, hidden=16,
+        max_proposals=3,
+    )  # fmt: skip
+    return c
 
 
 def init(net, batch, seed=0):
@@ -171,6 +187,54 @@ def test_outputs_shapes_finite_unit_axes(fusion):
     assert 0.005 < float(p.mean()) < 0.02 and float(p.max()) < 0.1
 
 
+def test_crop_patches_on_a_plane():
+    h, w, f = 40, 60, 50.0
+    K = jnp.array([[f, 0, 30.0], [0, f, 20.0], [0, 0, 1]])
+    v, u = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    rgb = np.stack([4 * u, 4 * v, np.full_like(u, 100)], -1).astype(np.uint8)  # linear ramps
+    depth = np.full((h, w), 2.0, np.float32)
+    # The first centre projects onto the principal point, the second onto the image's left edge.
+    centers = jnp.array([[0.0, 0.0, 2.0], [-30.0 / f * 2.0, 0.0, 2.0]])
+    p = np.asarray(model.crop_patches(jnp.asarray(rgb), jnp.asarray(depth), K, centers, 0.16, 8))
+    assert p.shape == (2, 8, 8, 7)
+    g = (np.arange(8) + 0.5) / 8 * 2 - 1  # grid in units of the half patch (2 px here)
+    gu, gv = np.meshgrid(g, g)  # [i, j]: row i (v), column j (u)
+    want_r = 4 * (30 + 2 * gu - 0.5) / 255 - 0.5  # bilinear on a ramp: exact
+    want_g = 4 * (20 + 2 * gv - 0.5) / 255 - 0.5
+    np.testing.assert_allclose(p[0, ..., 0], want_r, atol=1e-5)
+    np.testing.assert_allclose(p[0, ..., 1], want_g, atol=1e-5)
+    np.testing.assert_allclose(p[0, ..., 3], gu, atol=1e-5)  # x offset / (patch / 2)
+    np.testing.assert_allclose(p[0, ..., 4], gv, atol=1e-5)
+    np.testing.assert_allclose(p[0, ..., 5], 0.0, atol=1e-6)
+    np.testing.assert_array_equal(p[0, ..., 6], 1.0)
+    left = gu < 0  # grid u = 2 g: outside the image for g < 0
+    np.testing.assert_array_equal(p[1][left], 0.0)
+    np.testing.assert_array_equal(p[1, ..., 6][~left], 1.0)
+    np.testing.assert_allclose(p[1, ..., 3][~left], gu[~left], atol=1e-5)
+
+
+def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
+    c = refine_config()
+    batch = make_batch(c)
+    net = model.FreshNet(c)
+    variables = init(net, batch)
+    assert "refiner" in variables["params"]
+    proposals = batch.gt_center[:, :3] + 0.01
+    out = jax.jit(lambda v, b, q: net.apply(v, b, proposals=q))(variables, batch, proposals)
+    r = out.refined
+    assert r.centers.shape == r.log_size.shape == r.axis.shape == (2, 3, 3)
+    np.testing.assert_allclose(r.centers, proposals, atol=1e-6)  # zero-initialised offsets
+    np.testing.assert_allclose(jnp.exp(r.log_size), c.model.size_prior_m, rtol=1e-5)
+    np.testing.assert_allclose(jnp.linalg.norm(r.axis, axis=-1), 1.0, rtol=1e-5)
+    alone = jax.jit(lambda v, b, q: model.refine(c, v["params"], b, q))(variables, batch, proposals)
+    np.testing.assert_allclose(alone.axis, r.axis, rtol=1e-5, atol=1e-6)
+    assert net.apply(variables, batch).refined is None
+    # The patches see the source image: changing it changes the axes.
+    dark = dataclasses.replace(batch, source_rgb=batch.source_rgb // 2)
+    moved = model.refine(c, variables["params"], dark, proposals)
+    assert float(jnp.abs(moved.axis - r.axis).max()) > 1e-4
+
+
 def test_bad_fusion_is_a_value_error():
     c = tiny_config("sum")
     with pytest.raises(ValueError, match="fusion"):
@@ -204,20 +268,22 @@ def test_image_branch_weights_round_trip(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("axis_loss", ["cos", "abs_cos"])
-def test_loss_decreases_on_tiny_overfit(axis_loss):
-    c = tiny_config()
+@pytest.mark.parametrize("axis_loss,refine", [("cos", False), ("abs_cos", False), ("cos", True)])
+def test_loss_decreases_on_tiny_overfit(axis_loss, refine):
+    c = refine_config() if refine else tiny_config()
     c.loss.axis_loss = axis_loss
     batch = make_batch(c)
     net = model.FreshNet(c)
     params = init(net, batch)["params"]
     opt = optax.adam(3e-3)
     state = opt.init(params)
+    proposals = batch.gt_center[:, :3] + 0.01 if refine else None
 
     @jax.jit
     def step(params, state):
         def f(p):
-            return losses.loss_fn(net.apply({"params": p}, batch, train=True), batch, 1.0, c)
+            out = net.apply({"params": p}, batch, train=True, proposals=proposals)
+            return losses.loss_fn(out, batch, 1.0, c)
 
         (loss, metrics), grads = jax.value_and_grad(f, has_aux=True)(params)
         updates, state = opt.update(grads, state, params)
@@ -232,8 +298,14 @@ def test_loss_decreases_on_tiny_overfit(axis_loss):
     assert last["loss"] < 0.65 * first["loss"]
     assert last["loss/axis"] < 0.5 * first["loss/axis"]
     assert last["loss/box"] < first["loss/box"]
+    if refine:
+        assert last["loss/refine_axis"] < 0.5 * first["loss/refine_axis"]
+        assert last["refine_center_error_m"] < first["refine_center_error_m"]
 
 
 def test_outputs_is_a_pytree():
     leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6))
-    assert len(leaves) == len(dataclasses.fields(model.Outputs))
+    assert len(leaves) == len(dataclasses.fields(model.Outputs)) - 1  # refined: None
+    refined = model.Refined(*[jnp.zeros(1)] * 3)
+    leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6, refined=refined))
+    assert len(leaves) == 6 + len(dataclasses.fields(model.Refined))

@@ -241,6 +241,37 @@ def test_smoke_writes_test_metrics(smoke_run, sphere_dataset):
         np.testing.assert_allclose(again[k], written[k], rtol=1e-6, equal_nan=True, err_msg=k)
 
 
+def test_refiner_trains_and_gives_the_detections(sphere_dataset, tmp_path):
+    c = smoke_config(sphere_dataset)
+    c.model.refine.enabled = True
+    result = train.train_and_evaluate(c, str(tmp_path))
+    for k in REQUIRED:
+        assert k in result, k
+    rows = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+    refine_loss = [r["train/loss/refine_axis"] for r in rows if "train/loss/refine_axis" in r]
+    assert len(refine_loss) == c.max_steps and all(np.isfinite(refine_loss))
+    # The detections' boxes are the refiner's at the first stage's candidates.
+    from freshnet_jax import postprocess
+    from freshnet_jax.data import batches
+    from freshnet_jax.model import FreshNet, refine
+
+    variables = restore_best_variables(str(tmp_path))[0]
+    batch = next(batches(sphere_dataset, "test", c, 0, False, False, False))
+    net = FreshNet(c)
+    forward = train.make_forward(net, c)
+    stacked = jax.tree.map(lambda x: jnp.asarray(x)[None], variables)
+    det = jax.tree.map(lambda x: np.asarray(x[0]), forward(stacked, batch))
+    cand = postprocess.candidates(net.apply(variables, batch), c)
+    refined = refine(c, variables["params"], batch, cand.centers)
+    assert det.valid.any()
+    for i in range(len(det.valid)):
+        valid = det.valid[i]
+        for center, size in zip(det.centers[i][valid], det.sizes[i][valid], strict=True):
+            j = np.argmin(np.linalg.norm(np.asarray(refined.centers[i]) - center, axis=-1))
+            np.testing.assert_allclose(refined.centers[i, j], center, atol=1e-5)
+            np.testing.assert_allclose(np.exp(refined.log_size[i, j]), size, rtol=1e-5)
+
+
 def test_bad_batch_size_is_a_clear_error(sphere_dataset, tmp_path):
     c = smoke_config(sphere_dataset)
     c.data.batch_size = 100
