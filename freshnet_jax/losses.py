@@ -84,22 +84,19 @@ def refine_proposals(batch, key, config):
     return centers + rc.proposal_noise_m * jax.random.normal(key, centers.shape)
 
 
-def _refine_terms(refined, batch, include, kind: str):
-    """(box loss, axis loss, centre error m, axis error deg) of `model.Refined` [B, R] against
-    the first R labels, averaged over those in `include` [B, M]."""
-    r = refined.centers.shape[1]
-    inc = include[:, :r]
-    norm = jnp.maximum(jnp.sum(inc), 1).astype(jnp.float32)
-    mean = lambda x: jnp.sum(jnp.where(inc, x, 0.0)) / norm  # noqa: E731
-    delta = jnp.einsum(
-        "bmji,bmj->bmi", batch.gt_rotation[:, :r], refined.centers - batch.gt_center[:, :r]
-    )
-    diou = aligned_diou_loss(delta, jnp.exp(refined.log_size), batch.gt_size[:, :r])
-    true_axis = batch.gt_axis[:, :r]
-    cos = jnp.clip(jnp.sum(refined.axis * true_axis, -1), -1.0, 1.0)
+def _box_terms(center, log_size, axis, gt, mask, kind: str):
+    """(box loss, axis loss, centre error m, axis error deg) of predicted boxes (center, log
+    size, axis [..., 3]) against their labels gt = (center, rotation, size, axis), averaged
+    over `mask` [...] (divided by max(count, 1))."""
+    gt_center, gt_rotation, gt_size, gt_axis = gt
+    norm = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
+    mean = lambda x: jnp.sum(jnp.where(mask, x, 0.0)) / norm  # noqa: E731
+    delta = jnp.einsum("...ji,...j->...i", gt_rotation, center - gt_center)
+    diou = aligned_diou_loss(delta, jnp.exp(log_size), gt_size)
+    cos = jnp.clip(jnp.sum(axis * gt_axis, -1), -1.0, 1.0)
     return (
         mean(diou),
-        mean(axis_loss(refined.axis, true_axis, kind)),
+        mean(axis_loss(axis, gt_axis, kind)),
         mean(jnp.sqrt(jnp.sum(delta**2, -1) + 1e-12)),
         mean(jnp.degrees(jnp.arccos(cos))),
     )
@@ -131,32 +128,28 @@ def loss_fn(outputs, batch, occlusion_limit, config):
     )
     obj_loss = jnp.sum(jnp.where(loc_valid & ~ignored, focal, 0.0)) / norm
 
-    rot = _take(batch.gt_rotation, target)  # [B, Q, 3, 3]
-    pred_center = outputs.locations + outputs.center_offset
-    delta = jnp.einsum("bqji,bqj->bqi", rot, pred_center - _take(batch.gt_center, target))
-    diou = aligned_diou_loss(delta, jnp.exp(outputs.log_size), _take(batch.gt_size, target))
-    box_loss = jnp.sum(jnp.where(positive, diou, 0.0)) / norm
-
-    true_axis = _take(batch.gt_axis, target)
-    ax = axis_loss(outputs.axis, true_axis, lc.axis_loss)
-    ax_loss = jnp.sum(jnp.where(positive, ax, 0.0)) / norm
-
+    gt = [_take(x, target) for x in (batch.gt_center, batch.gt_rotation, batch.gt_size,
+                                     batch.gt_axis)]  # fmt: skip
+    box_loss, ax_loss, center_error, angle = _box_terms(
+        outputs.locations + outputs.center_offset, outputs.log_size, outputs.axis, gt,
+        positive, lc.axis_loss,
+    )  # fmt: skip
     loss = lc.objectness_weight * obj_loss + lc.box_weight * box_loss + lc.axis_weight * ax_loss
-    cos = jnp.clip(jnp.sum(outputs.axis * true_axis, -1), -1.0, 1.0)
-    angle = jnp.degrees(jnp.arccos(cos))
     metrics = {
         "loss": loss,
         "loss/objectness": obj_loss,
         "loss/box": box_loss,
         "loss/axis": ax_loss,
         "num_positive": num_pos.astype(jnp.float32) / outputs.locations.shape[0],
-        "axis_error_deg": jnp.sum(jnp.where(positive, angle, 0.0)) / norm,
-        "center_error_m": jnp.sum(jnp.where(positive, jnp.sqrt(jnp.sum(delta**2, -1) + 1e-12), 0.0))
-        / norm,
+        "axis_error_deg": angle,
+        "center_error_m": center_error,
     }
-    if outputs.refined is not None:
-        r_box, r_axis, r_center, r_angle = _refine_terms(
-            outputs.refined, batch, include, lc.axis_loss
+    if outputs.refined is not None:  # the refined boxes against the first R labels
+        r = outputs.refined
+        n = r.centers.shape[1]
+        gt = [x[:, :n] for x in (batch.gt_center, batch.gt_rotation, batch.gt_size, batch.gt_axis)]
+        r_box, r_axis, r_center, r_angle = _box_terms(
+            r.centers, r.log_size, r.axis, gt, include[:, :n], lc.axis_loss
         )
         loss = loss + lc.refine_box_weight * r_box + lc.refine_axis_weight * r_axis
         metrics.update({
