@@ -14,6 +14,7 @@ import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from experiments import compile_cache
 from orchard import build
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "configs/build_dataset.py[:variant]")
@@ -24,6 +25,7 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    compile_cache.enable(_WORKDIR.value)
     logging.info("devices: %s", jax.devices())
     logging.info("config:\n%s", _CONFIG.value)
     summary = build.build_datasets(_CONFIG.value, _WORKDIR.value)

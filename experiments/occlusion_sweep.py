@@ -16,7 +16,7 @@ import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from experiments import pipeline, sweep
+from experiments import compile_cache, pipeline, sweep
 from experiments.analysis import report
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "configs/occlusion_sweep.py[:variant]")
@@ -28,6 +28,7 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     config, workdir = _CONFIG.value, _WORKDIR.value
+    compile_cache.enable(workdir)
     logging.info("devices: %s", jax.devices())
     start = time.time()
     prepared = pipeline.prepare(workdir, config)

@@ -8,6 +8,7 @@ import jax
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from experiments import compile_cache
 from gsplat_jax.train import train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "training config", lock_config=True)
@@ -18,6 +19,7 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    compile_cache.enable(_WORKDIR.value)
     logging.info("devices: %s", jax.devices())
     logging.info("config:\n%s", _CONFIG.value)
     result = train_and_evaluate(_CONFIG.value, _WORKDIR.value)

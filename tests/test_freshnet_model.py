@@ -226,12 +226,13 @@ def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
     np.testing.assert_allclose(r.centers, proposals, atol=1e-6)  # zero-initialised offsets
     np.testing.assert_allclose(jnp.exp(r.log_size), c.model.size_prior_m, rtol=1e-5)
     np.testing.assert_allclose(jnp.linalg.norm(r.axis, axis=-1), 1.0, rtol=1e-5)
-    alone = jax.jit(lambda v, b, q: model.refine(c, v["params"], b, q))(variables, batch, proposals)
+    refine = jax.jit(lambda v, b, q: model.refine(c, v["params"], b, q))
+    alone = refine(variables, batch, proposals)
     np.testing.assert_allclose(alone.axis, r.axis, rtol=1e-5, atol=1e-6)
-    assert net.apply(variables, batch).refined is None
+    assert jax.eval_shape(net.apply, variables, batch).refined is None
     # The patches see the source image: changing it changes the axes.
     dark = dataclasses.replace(batch, source_rgb=batch.source_rgb // 2)
-    moved = model.refine(c, variables["params"], dark, proposals)
+    moved = refine(variables, dark, proposals)
     assert float(jnp.abs(moved.axis - r.axis).max()) > 1e-4
 
 

@@ -256,17 +256,20 @@ def test_refiner_trains_and_gives_the_detections(sphere_dataset, tmp_path):
     from freshnet_jax.model import FreshNet, refine
 
     variables = restore_best_variables(str(tmp_path))[0]
-    batch = next(batches(sphere_dataset, "test", c, 0, False, False, False))
+    ds = read_dataset(sphere_dataset)
+    images = train.predict(variables, c, ds, "test")
+    batch = next(batches(ds, "test", c, 0, False, False, False))
     net = FreshNet(c)
-    forward = train.make_forward(net, c)
-    stacked = jax.tree.map(lambda x: jnp.asarray(x)[None], variables)
-    det = jax.tree.map(lambda x: np.asarray(x[0]), forward(stacked, batch))
-    cand = postprocess.candidates(net.apply(variables, batch), c)
-    refined = refine(c, variables["params"], batch, cand.centers)
-    assert det.valid.any()
-    for i in range(len(det.valid)):
-        valid = det.valid[i]
-        for center, size in zip(det.centers[i][valid], det.sizes[i][valid], strict=True):
+
+    @jax.jit
+    def refined_candidates(v, b):
+        return refine(c, v["params"], b, postprocess.candidates(net.apply(v, b), c).centers)
+
+    refined = refined_candidates(variables, batch)
+    assert all(len(pred) > 0 for pred, _ in images)
+    for i in range(len(batch.points)):
+        pred = images[i][0]
+        for center, size in zip(pred.centers, pred.sizes, strict=True):
             j = np.argmin(np.linalg.norm(np.asarray(refined.centers[i]) - center, axis=-1))
             np.testing.assert_allclose(refined.centers[i, j], center, atol=1e-5)
             np.testing.assert_allclose(np.exp(refined.log_size[i, j]), size, rtol=1e-5)

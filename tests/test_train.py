@@ -291,6 +291,7 @@ def test_binary_smoke(tiny_scene, tmp_path):
     assert read_ply(workdir / "splat.ply").capacity == metrics["num_gaussians"]
     assert sorted(os.listdir(workdir / "checkpoints")) == ["10"]
     assert len(os.listdir(workdir / "eval" / "depth")) == 3
+    assert os.listdir(workdir / "jax_cache")  # experiments.compile_cache kept its programs
 
 
 def test_binary_refuses_extra_arguments(tiny_scene, tmp_path):
