@@ -340,11 +340,18 @@ def collate(samples: list[dict]) -> Batch:
     )
 
 
-_CACHE: dict = {}
+_CACHE: dict = {}  # key -> (sample dict, bytes), oldest first
+_CACHE_BYTES = [0]
+
+
+def _nbytes(sample: dict) -> int:
+    return sum(np.asarray(x).nbytes for x in jax.tree.leaves(sample))
 
 
 def _cached_sample(dataset, sample, config) -> dict:
-    """`load_sample` memoised in memory by (dataset, sample id, data and grouping config)."""
+    """`load_sample` memoised in memory by (dataset, sample id, data and grouping config), up to
+    config.data.cache_mb megabytes for all datasets together (the oldest entries leave first;
+    a sample holds 2.2 MB at the defaults, 1.6 of it the refiner's source canvas)."""
     key = (
         str(getattr(dataset, "path", id(dataset))),
         str(sample.id),
@@ -360,10 +367,16 @@ def _cached_sample(dataset, sample, config) -> dict:
         ),
     )
     if key not in _CACHE:
-        if len(_CACHE) >= config.data.cache_samples:
-            _CACHE.pop(next(iter(_CACHE)))
-        _CACHE[key] = load_sample(dataset, sample, config)
-    return _CACHE[key]
+        value = load_sample(dataset, sample, config)
+        size = _nbytes(value)
+        budget = config.data.cache_mb * 2**20
+        while _CACHE and _CACHE_BYTES[0] + size > budget:
+            _CACHE_BYTES[0] -= _CACHE.pop(next(iter(_CACHE)))[1]
+        if size > budget:
+            return value
+        _CACHE[key] = (value, size)
+        _CACHE_BYTES[0] += size
+    return _CACHE[key][0]
 
 
 def batches(

@@ -54,7 +54,7 @@ def default_model_config() -> ml_collections.ConfigDict:
         max_occlusion=1.0,  # applied when reading; the training limit is a loss mask.
         batch_size=8,
         seed=0,
-        cache_samples=20000,
+        cache_mb=4096.0,  # the loader keeps loaded samples up to this many MB in memory
     )
     c.augment = dict(
         rotate_deg=10.0,

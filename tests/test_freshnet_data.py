@@ -248,3 +248,25 @@ def test_load_sample_and_batches(tmp_path):
     assert [len(x.points) for x in rest] == [2, 2, 1]
     again = list(data.batches(ds, "train", c, 0, augment=True, shuffle=True, drop_remainder=True))
     np.testing.assert_array_equal(again[1].points, got[1].points)
+
+
+def test_sample_cache_keeps_to_its_budget(tmp_path):
+    specs = [(f"s{i}", "train", 1, [0.1]) for i in range(6)]
+    write_tiny(tmp_path / "ds", specs)
+    ds = read_dataset(tmp_path / "ds")
+    c = small_config()
+    c.data.batch_size = 2
+    one = data._nbytes(data.load_sample(ds, ds.sample("s0"), c))
+    data._CACHE.clear()
+    data._CACHE_BYTES[0] = 0
+    c.data.cache_mb = 2.5 * one / 2**20  # room for two samples
+    first = list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=True))
+    assert len(data._CACHE) == 2 and data._CACHE_BYTES[0] == 2 * one
+    again = list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=True))
+    for a, b in zip(first, again, strict=True):  # evicted samples are loaded again, the same
+        np.testing.assert_array_equal(a.points, b.points)
+    c.data.cache_mb = 0.5 * one / 2**20  # a sample larger than the budget is not kept
+    data._CACHE.clear()
+    data._CACHE_BYTES[0] = 0
+    list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=True))
+    assert not data._CACHE and data._CACHE_BYTES[0] == 0
