@@ -86,9 +86,9 @@ def default_model_config() -> ml_collections.ConfigDict:
         refine=dict(
             enabled=True,
             patch_m=0.16,
-            patch_px=32,
+            patch_px=48,  # 3.3 mm a sample; 32 px at stride 1 first: same quality, 1.33x the step
             channels=(32, 48, 64, 96),
-            strides=(1, 2, 2, 2),
+            strides=(2, 2, 2, 2),
             groups=4,
             hidden=128,
             max_proposals=32,
