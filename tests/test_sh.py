@@ -57,6 +57,26 @@ def test_degree1_axis_directions():
     np.testing.assert_allclose(sh.sh_basis(1, dirs), expected, rtol=1e-6, atol=1e-7)
 
 
+def test_degree2_and_3_hand_values():
+    """At d = (1, 2, 2) / 3 every basis function of bands 2 and 3 is nonzero: the closed-form
+    constants (Inria's sign convention) times the polynomials' values worked out by hand, so a
+    sign or constant wrong anywhere fails (orthonormality and the addition theorem cannot see
+    signs)."""
+    pi = math.pi
+    a, b = math.sqrt(15 / pi) / 2, math.sqrt(5 / pi) / 4  # band 2
+    c, e, f, g = (math.sqrt(35 / (2 * pi)) / 4, math.sqrt(105 / pi) / 2,
+                  math.sqrt(21 / (2 * pi)) / 4, math.sqrt(7 / pi) / 4)  # fmt: skip
+    # x = 1/3, y = z = 2/3: xy = 2/9, yz = 4/9, 2zz - xx - yy = 3/9, xz = 2/9, xx - yy = -3/9;
+    # y(3xx - yy) = -2/27, xyz = 4/27, y(4zz - xx - yy) = 22/27, z(2zz - 3xx - 3yy) = -14/27,
+    # x(4zz - xx - yy) = 11/27, z(xx - yy) = -6/27, x(xx - 3yy) = -11/27.
+    band2 = [a * 2 / 9, -a * 4 / 9, b * 3 / 9, -a * 2 / 9, a / 2 * -3 / 9]
+    band3 = [-c * -2 / 27, e * 4 / 27, -f * 22 / 27, g * -14 / 27, -f * 11 / 27,
+             e / 2 * -6 / 27, -c * -11 / 27]  # fmt: skip
+    basis = np.asarray(sh.sh_basis(3, jnp.asarray([[1.0, 2.0, 2.0]]) / 3.0))[0]
+    np.testing.assert_allclose(basis[4:9], band2, rtol=1e-5)
+    np.testing.assert_allclose(basis[9:16], band3, rtol=1e-5)
+
+
 def test_eval_sh_normalises_directions_and_handles_zero():
     rng = np.random.default_rng(1)
     coeffs = jnp.asarray(rng.normal(0, 0.3, (5, 16, 3)), jnp.float32)
@@ -80,7 +100,8 @@ def test_basis_is_orthonormal_on_the_sphere():
 @pytest.mark.parametrize("degree", [0, 1, 2, 3])
 def test_addition_theorem(degree):
     """sum_m Y_lm(d)^2 = (2l + 1) / (4 pi) for every direction: each band is a whole,
-    correctly normalised irreducible set (this pins the degree 2 and 3 constants)."""
+    correctly normalised irreducible set (this pins the magnitudes of the degree 2 and 3
+    constants, not their signs: test_degree2_and_3_hand_values does)."""
     dirs = np.random.default_rng(2).normal(size=(50, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     basis = np.asarray(sh.sh_basis(degree, jnp.asarray(dirs, jnp.float32)), np.float64)
