@@ -164,6 +164,22 @@ def test_ascii_and_big_endian(tmp_path, fmt):
     _assert_matches_columns(g, cols, 24)
 
 
+@pytest.mark.parametrize("num_rest, degree", [(0, 0), (45, 3)])
+def test_other_writers_files_at_degrees_0_and_3(tmp_path, num_rest, degree):
+    """Files our writer did not make (shuffled properties, an extra one, double f_rest) at the
+    lowest and highest SH degree."""
+    rng = np.random.default_rng(3 + degree)
+    cols = _columns(rng, 6, num_rest)
+    cols["confidence"] = rng.uniform(size=6)
+    names = list(rng.permutation(_inria_names(num_rest) + ["confidence"]))
+    props = [("double" if n.startswith("f_rest") else "float", n) for n in names]
+    path = tmp_path / f"degree{degree}.ply"
+    _write_file(path, "binary_little_endian", props, cols)
+    g = ply.read_ply(path)
+    assert g.capacity == 6 and g.sh_degree == degree
+    _assert_matches_columns(g, cols, num_rest)
+
+
 def test_f_rest_is_channel_major_on_read_and_write(tmp_path):
     cols = {n: np.zeros(1) for n in _inria_names(9)}
     for c in range(3):
