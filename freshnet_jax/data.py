@@ -341,7 +341,6 @@ def collate(samples: list[dict]) -> Batch:
 
 
 _CACHE: dict = {}  # key -> (sample dict, bytes), oldest first
-_CACHE_BYTES = [0]
 
 
 def _nbytes(sample: dict) -> int:
@@ -366,17 +365,17 @@ def _cached_sample(dataset, sample, config) -> dict:
             default=str,
         ),
     )
-    if key not in _CACHE:
-        value = load_sample(dataset, sample, config)
-        size = _nbytes(value)
-        budget = config.data.cache_mb * 2**20
-        while _CACHE and _CACHE_BYTES[0] + size > budget:
-            _CACHE_BYTES[0] -= _CACHE.pop(next(iter(_CACHE)))[1]
-        if size > budget:
-            return value
+    if key in _CACHE:
+        return _CACHE[key][0]
+    value = load_sample(dataset, sample, config)
+    size = _nbytes(value)
+    budget = config.data.cache_mb * 2**20
+    used = sum(n for _, n in _CACHE.values())
+    while _CACHE and used + size > budget:
+        used -= _CACHE.pop(next(iter(_CACHE)))[1]
+    if size <= budget:
         _CACHE[key] = (value, size)
-        _CACHE_BYTES[0] += size
-    return _CACHE[key][0]
+    return value
 
 
 def batches(

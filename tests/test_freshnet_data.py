@@ -258,15 +258,13 @@ def test_sample_cache_keeps_to_its_budget(tmp_path):
     c.data.batch_size = 2
     one = data._nbytes(data.load_sample(ds, ds.sample("s0"), c))
     data._CACHE.clear()
-    data._CACHE_BYTES[0] = 0
     c.data.cache_mb = 2.5 * one / 2**20  # room for two samples
     first = list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=True))
-    assert len(data._CACHE) == 2 and data._CACHE_BYTES[0] == 2 * one
+    assert len(data._CACHE) == 2 and sum(n for _, n in data._CACHE.values()) == 2 * one
     again = list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=True))
     for a, b in zip(first, again, strict=True):  # evicted samples are loaded again, the same
         np.testing.assert_array_equal(a.points, b.points)
     c.data.cache_mb = 0.5 * one / 2**20  # a sample larger than the budget is not kept
     data._CACHE.clear()
-    data._CACHE_BYTES[0] = 0
     list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=True))
-    assert not data._CACHE and data._CACHE_BYTES[0] == 0
+    assert not data._CACHE
