@@ -57,7 +57,7 @@ def test_fit_reaches_psnr(fitted):
 
     Measured: 27.4 dB PSNR, 0.92 SSIM on the 3 held-out views, 300 -> 346 Gaussians (growth at
     steps 40, 80, 120). The run took ~30 s on the shared 2-core CPU when this was written and
-    76 s in session 11 (the fixture alone, the first step 16 s of compiling); the VM's speed
+    76 s in December 2026 (the fixture alone, the first step 16 s of compiling); the VM's speed
     varies. The SfM initialisation alone renders the training views at ~17 dB.
     """
     _, _, result, seconds = fitted
