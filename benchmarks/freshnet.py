@@ -81,7 +81,7 @@ def time_to_targets(metrics_file: str, prefix: str) -> dict[str, tuple[int, floa
     return first
 
 
-def _parse_sets(items):
+def parse_sets(items):
     out = {}
     for item in items:
         key, _, text = item.partition("=")
@@ -110,7 +110,7 @@ def main():
         config.max_steps = args.max_steps
     if args.batch_size is not None:
         config.data.batch_size = args.batch_size
-    config.update_from_flattened_dict(_parse_sets(args.set))
+    config.update_from_flattened_dict(parse_sets(args.set))
     workdir = args.workdir or tempfile.mkdtemp(prefix="freshnet_bench_")
     print(f"dataset {args.dataset}, variant {args.variant}, {config.max_steps} steps, batch "
           f"{config.data.batch_size}, devices {jax.devices()}, workdir {workdir}")  # fmt: skip

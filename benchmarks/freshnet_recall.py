@@ -1,0 +1,125 @@
+"""Where a trained FreshNet misses fruits: recall by occlusion and by detection locations.
+
+    python -m benchmarks.freshnet_recall --workdir=DIR --dataset=PATH [--split=test] \
+        [--member=0] [--variant=default] [--set key=value ...]
+
+For every label of the split inside the test occlusion limit: its best 3D IoU with the member's
+detections (its best checkpoint, at the score threshold in its eval/test_metrics.json), and how
+many of the first stage's detection locations (the first model.sa_centers[0] points of the
+loader's cloud) lie inside its box grown by --margin-m on every side. Prints recall at IoU 0.5
+per occlusion bin, split by that count. The workdir keeps no config: --variant and --set must
+repeat the training run's (those of `benchmarks.freshnet`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+from absl import logging
+
+from benchmarks.freshnet import parse_sets
+from configs import train_freshnet
+from freshnet_jax import data, metrics, train
+from freshnet_jax.train_state import restore_best_variables
+from orchard.dataset import read_dataset
+
+COUNT_GROUPS = ((0, 0), (1, 1), (2, 3), (4, None))  # inclusive ranges of locations in a box
+
+
+def locations_in_boxes(points, valid, num_locations: int, centers, sizes, rotations, margin: float):
+    """How many detection locations lie in each box.
+
+    points: [P, 3], valid: [P] bool (one sample's cloud; locations are its first
+    num_locations points); centers, sizes: [M, 3]; rotations: [M, 3, 3] (columns: the box axes in
+    the points' frame); margin: metres added to every half size. -> [M] int.
+    """
+    loc = np.asarray(points, np.float64)[:num_locations]
+    ok = np.asarray(valid, bool)[:num_locations]
+    local = np.einsum("mqi,mij->mqj", loc[None] - np.asarray(centers)[:, None], rotations)
+    inside = np.all(np.abs(local) <= np.asarray(sizes)[:, None] / 2 + margin, axis=-1)
+    return np.sum(inside & ok[None], axis=1)
+
+
+def label_rows(config, dataset, split: str, variables, threshold: float, margin: float):
+    """[L, 3] rows (occlusion, locations in the box, best IoU at `threshold`) of the split's
+    labels inside config.test_occlusion_limit."""
+    images = train.predict(variables, config, dataset, split)
+    rows = []
+    for sample, (pred, lab), iou in zip(
+        dataset.split(split), images, metrics.pairwise_ious(images), strict=True
+    ):
+        occ = np.asarray(lab.occlusion)
+        inside = occ <= config.test_occlusion_limit
+        if not inside.any():
+            continue
+        keep = pred.scores >= threshold
+        best = iou[keep].max(axis=0) if keep.any() else np.zeros(len(occ))
+        s = data.load_sample(dataset, sample, config)
+        counts = locations_in_boxes(
+            s["points"][:, :3], s["point_valid"], config.model.sa_centers[0],
+            np.asarray(lab.center), np.asarray(lab.size), np.asarray(lab.rotation), margin,
+        )  # fmt: skip
+        rows += list(zip(occ[inside], counts[inside], best[inside], strict=True))
+    return np.asarray(rows, np.float64).reshape(-1, 3)
+
+
+def recall_table(rows, limit: float) -> list[str]:
+    """Lines of recall at IoU 0.5 per occlusion bin and location count (n in brackets)."""
+    edges = [0.0, 0.2, 0.5, 0.7, limit]
+    head = ["0 locations", "1", "2-3", "4 or more"]
+    lines = [
+        f"{'occlusion':12s} {'labels':>6s} {'recall':>6s}  " + "  ".join(f"{h:>12s}" for h in head)
+    ]
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        upper = rows[:, 0] <= hi if hi == limit else rows[:, 0] < hi
+        m = (rows[:, 0] >= lo) & upper
+        cells = []
+        for a, b in COUNT_GROUPS:
+            q = m & (rows[:, 1] >= a) & (rows[:, 1] <= (np.inf if b is None else b))
+            rec = np.mean(rows[q, 2] > 0.5) if q.any() else float("nan")
+            cells.append(f"{rec:.2f} ({int(q.sum())})".rjust(12))
+        rec = np.mean(rows[m, 2] > 0.5) if m.any() else float("nan")
+        lines.append(
+            f"{f'{lo:.0%}-{hi:.0%}':12s} {int(m.sum()):6d} {rec:6.2f}  " + "  ".join(cells)
+        )
+    lines.append(f"{'all':12s} {len(rows):6d} {np.mean(rows[:, 2] > 0.5):6.3f}")
+    return lines
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--workdir", required=True, help="a finished FreshNet training run")
+    parser.add_argument("--dataset", required=True)
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--member", type=int, default=0)
+    parser.add_argument("--margin-m", type=float, default=0.005)
+    parser.add_argument("--variant", default="default", choices=("default", "smoke", "paper"))
+    parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
+    args = parser.parse_args()
+    logging.set_verbosity(logging.WARNING)
+    config = train_freshnet.get_config(args.variant)
+    config.dataset = args.dataset
+    config.update_from_flattened_dict(parse_sets(args.set))
+    members = restore_best_variables(args.workdir)
+    if not 0 <= args.member < len(members):
+        raise SystemExit(f"{args.workdir}: --member {args.member} of {len(members)} members")
+    sub = "" if len(members) == 1 else f"member_{args.member}"
+    path = os.path.join(args.workdir, "eval", sub, "test_metrics.json")
+    if not os.path.exists(path):
+        raise SystemExit(f"{path}: missing (the run has not finished)")
+    with open(path) as f:
+        threshold = float(json.load(f)["score_threshold"])
+    dataset = read_dataset(args.dataset)
+    rows = label_rows(config, dataset, args.split, members[args.member], threshold, args.margin_m)
+    limit, n = config.test_occlusion_limit, config.model.sa_centers[0]
+    print(f"{args.workdir} member {args.member}, {args.split} split, score threshold "
+          f"{threshold:.3f}, labels up to {limit:.0%} occlusion, {n} locations, box margin "
+          f"{args.margin_m * 1000:.0f} mm")  # fmt: skip
+    print("\n".join(recall_table(rows, limit)))
+
+
+if __name__ == "__main__":
+    main()
