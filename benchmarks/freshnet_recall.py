@@ -24,6 +24,7 @@ from benchmarks.freshnet import parse_sets
 from configs import train_freshnet
 from freshnet_jax import data, metrics, train
 from freshnet_jax.train_state import restore_best_variables
+from gsplat_jax import pointcloud
 from orchard.dataset import read_dataset
 
 COUNT_GROUPS = ((0, 0), (1, 1), (2, 3), (4, None))  # inclusive ranges of locations in a box
@@ -36,20 +37,28 @@ def locations_in_boxes(points, valid, num_locations: int, centers, sizes, rotati
     num_locations points); centers, sizes: [M, 3]; rotations: [M, 3, 3] (columns: the box axes in
     the points' frame); margin: metres added to every half size. -> [M] int.
     """
-    loc = np.asarray(points, np.float64)[:num_locations]
-    ok = np.asarray(valid, bool)[:num_locations]
-    local = np.einsum("mqi,mij->mqj", loc[None] - np.asarray(centers)[:, None], rotations)
-    inside = np.all(np.abs(local) <= np.asarray(sizes)[:, None] / 2 + margin, axis=-1)
-    return np.sum(inside & ok[None], axis=1)
+    loc = np.asarray(points)[:num_locations][np.asarray(valid, bool)[:num_locations]]
+    return np.array(
+        [pointcloud.in_box(loc, c, s + 2 * margin, r).sum()
+         for c, s, r in zip(centers, np.asarray(sizes), rotations, strict=True)],
+        dtype=np.int64,
+    )  # fmt: skip
 
 
 def label_rows(config, dataset, split: str, variables, threshold: float, margin: float):
     """[L, 3] rows (occlusion, locations in the box, best IoU at `threshold`) of the split's
-    labels inside config.test_occlusion_limit."""
+    labels inside config.test_occlusion_limit. The clouds are the ones the detections came
+    from: the loader's batches, in split order (its cache holds them from the prediction)."""
     images = train.predict(variables, config, dataset, split)
+    clouds = (
+        (b.points[i, :, :3], b.point_valid[i])
+        for b in data.batches(dataset, split, config, seed=config.seed, augment=False,
+                              shuffle=False, drop_remainder=False)
+        for i in range(b.points.shape[0])
+    )  # fmt: skip
     rows = []
-    for sample, (pred, lab), iou in zip(
-        dataset.split(split), images, metrics.pairwise_ious(images), strict=True
+    for (points, valid), (pred, lab), iou in zip(
+        clouds, images, metrics.pairwise_ious(images), strict=True
     ):
         occ = np.asarray(lab.occlusion)
         inside = occ <= config.test_occlusion_limit
@@ -57,9 +66,8 @@ def label_rows(config, dataset, split: str, variables, threshold: float, margin:
             continue
         keep = pred.scores >= threshold
         best = iou[keep].max(axis=0) if keep.any() else np.zeros(len(occ))
-        s = data.load_sample(dataset, sample, config)
         counts = locations_in_boxes(
-            s["points"][:, :3], s["point_valid"], config.model.sa_centers[0],
+            points, valid, config.model.sa_centers[0],
             np.asarray(lab.center), np.asarray(lab.size), np.asarray(lab.rotation), margin,
         )  # fmt: skip
         rows += list(zip(occ[inside], counts[inside], best[inside], strict=True))
