@@ -193,9 +193,8 @@ def read_trees(path) -> list[TreeBox]:
 
 
 def points_in_box(points: np.ndarray, box: TreeBox) -> np.ndarray:
-    """[N] bool: points [N, 3] inside the oriented box."""
-    local = (np.asarray(points) - box.center) @ np.asarray(box.rotation)
-    return np.all(np.abs(local) <= np.asarray(box.size) / 2, axis=-1)
+    """[N] bool: points [N, 3] inside the tree's oriented box (`pointcloud.in_box`)."""
+    return pointcloud.in_box(points, box.center, box.size, box.rotation)
 
 
 # ---------------------------------------------------------------------------------------------
