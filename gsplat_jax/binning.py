@@ -18,6 +18,12 @@ import jax
 import jax.numpy as jnp
 
 SUBTILES = 4  # fine tiles per coarse tile edge in the two-level binning
+# The coarse buffer is capacity // COARSE_SHARE long. An entry of it feeds 1 to SUBTILES^2
+# fine entries (5 in the shared garden scene), so a share near that keeps the buffer, whose
+# every slot is tested against SUBTILES^2 fine tiles, from being mostly padding.
+COARSE_SHARE = 8
+_FIRST_NAN_KEY = 0x7F800001  # int32 bit patterns above +inf (NaNs): keys of hidden Gaussians
+_NAN_KEYS = 2**31 - 1 - _FIRST_NAN_KEY
 
 
 @jax.tree_util.register_dataclass
@@ -60,12 +66,12 @@ def tile_ranges(means2d, radii, tile_size, tiles_x, tiles_y):
 def count_intersections(means2d, radii, tile_size: int, width: int, height: int) -> jax.Array:
     """[] int32 buffer length (`capacity`) that `bin_gaussians` needs for this tiling.
 
-    The larger of the fine candidates (tiles of each Gaussian's box) and SUBTILES times the
-    coarse candidates, since the coarse buffer is capacity // SUBTILES long.
+    The larger of the fine candidates (tiles of each Gaussian's box) and COARSE_SHARE times
+    the coarse candidates, since the coarse buffer is capacity // COARSE_SHARE long.
     """
     fine = _num_candidates(means2d, radii, tile_size, width, height)
     coarse = _num_candidates(means2d, radii, tile_size * SUBTILES, width, height)
-    return jnp.maximum(fine, SUBTILES * coarse)
+    return jnp.maximum(fine, COARSE_SHARE * coarse)
 
 
 def _num_candidates(means2d, radii, tile_size, width, height):
@@ -101,12 +107,35 @@ def _ellipse_touches_rect(dx0, dx1, dy0, dy1, conics, extents):
 
 
 def _depth_order(depths, counts):
-    """Permutation [N] putting Gaussians with intersections in increasing depth order."""
+    """Permutation [N] putting Gaussians with intersections in increasing depth order (ties
+    by index); the others go last.
+
+    A one-operand sort of 32-bit keys is ~4x faster on CPU than sorting (key, index) pairs:
+    the keys are sorted alone, each Gaussian finds its key's first position by binary search,
+    and Gaussians sharing a key claim the following positions in index order.
+    """
+    n = depths.shape[0]
+    iota = jnp.arange(n, dtype=jnp.int32)
     bits = jax.lax.bitcast_convert_type(jax.lax.stop_gradient(depths), jnp.int32)
-    # Positive floats order like their bit patterns; culled Gaussians (counts 0) go last.
-    keys = jnp.where((counts > 0) & (depths > 0), bits, jnp.iinfo(jnp.int32).max)
-    iota = jnp.arange(depths.shape[0], dtype=jnp.int32)
-    return jax.lax.sort((keys, iota), num_keys=1, is_stable=True)[1]
+    # Positive floats order like their bit patterns (finite ones lie below 0x7F800000).
+    shown = (counts > 0) & (depths > 0) & jnp.isfinite(depths)
+    if n > _NAN_KEYS:  # keys past the finite floats would not be unique
+        keys = jnp.where(shown, bits, jnp.iinfo(jnp.int32).max)
+        return jax.lax.sort((keys, iota), num_keys=1, is_stable=True)[1]
+    keys = jnp.where(shown, bits, _FIRST_NAN_KEY + iota)  # the others: unique, after
+    slot = jnp.searchsorted(jax.lax.sort(keys), keys, side="left", method="scan")
+    slot = slot.astype(jnp.int32)
+
+    def claim(carry):  # the lowest index pending at a slot takes it; the others move on
+        slot, placed, _ = carry
+        want = jnp.where(placed, n, slot)
+        owner = jnp.full((n + 1,), n, jnp.int32).at[want].min(iota, mode="promise_in_bounds")
+        won = placed | (owner[slot] == iota)
+        return jnp.where(won, slot, slot + 1), won, jnp.all(won)
+
+    placed = jnp.zeros((n,), bool)
+    slot, _, _ = jax.lax.while_loop(lambda c: ~c[2], claim, (slot, placed, jnp.asarray(False)))
+    return jnp.zeros((n,), jnp.int32).at[slot].set(iota, unique_indices=True)
 
 
 def _tile_rect(tx, ty, tile_size, means):
@@ -182,7 +211,7 @@ def bin_gaussians(
 
     Two levels, so that only the short coarse list is sorted: (coarse tile, Gaussian) pairs
     of tiles SUBTILES x larger are sorted by (tile, depth) in a buffer of capacity //
-    SUBTILES; each entry is then tested against the SUBTILES^2 fine tiles of its coarse tile,
+    COARSE_SHARE; each entry is then tested against the SUBTILES^2 fine tiles of its coarse tile,
     and prefix sums of those tests place it in the fine lists, in order (no second sort).
 
     Args:
@@ -203,7 +232,7 @@ def bin_gaussians(
     coarse_size = tile_size * s
     ctx, cty = tile_grid(width, height, coarse_size)
     num_coarse = ctx * cty
-    coarse_capacity = max(1, capacity // s)
+    coarse_capacity = max(1, capacity // COARSE_SHARE)
     ctile, cgid, c_needed = _sorted_candidates(
         means2d, radii, depths, conics, extents, coarse_size, width, height, coarse_capacity
     )
@@ -224,10 +253,10 @@ def bin_gaussians(
         jax.lax.stop_gradient(extents)[cgid][:, None],
     )
     mask = valid[:, None] & (fx < tiles_x) & (fy < tiles_y) & touches
-    # cum[i, q]: entries before slot i (of all coarse tiles) that touch subtile q.
-    cum = jnp.concatenate(
-        [jnp.zeros((1, s * s), jnp.int32), jnp.cumsum(mask.astype(jnp.int32), axis=0)]
-    )
+    # cum[i, q]: entries before slot i (of all coarse tiles) that touch subtile q. (On CPU
+    # associative_scan runs this ~2.5x faster than jnp.cumsum, measured at 393k x 16.)
+    cum = jax.lax.associative_scan(jnp.add, mask.astype(jnp.int32), axis=0)
+    cum = jnp.concatenate([jnp.zeros((1, s * s), jnp.int32), cum])
     # Fine tile of each (coarse tile, subtile); each fine tile has exactly one parent.
     gx = (coarse_ids % ctx)[:, None] * s + q % s
     gy = (coarse_ids // ctx)[:, None] * s + q // s
@@ -239,9 +268,11 @@ def bin_gaussians(
     # Position of each entry in its fine list: list start + entries before it in its tile.
     start_of = jnp.concatenate([fine_start, jnp.zeros((1,), jnp.int32)])[fine[c]]  # [Cc, s^2]
     pos = start_of + cum[:-1] - cum[cstart[c]]
-    pos = jnp.where(mask, pos, capacity).reshape(-1)
+    pos = jnp.where(mask, jnp.minimum(pos, capacity), capacity).reshape(-1)
     src = jnp.broadcast_to(cgid[:, None], mask.shape).reshape(-1)
-    ids = jnp.zeros((capacity,), jnp.int32).at[pos].set(src, mode="drop")
+    # Slot `capacity` takes what does not fit (bounds-checked scatters are slower on CPU).
+    ids = jnp.zeros((capacity + 1,), jnp.int32).at[pos].set(src, mode="promise_in_bounds")
+    ids = ids[:capacity]
     total = fine_end[-1]
     return TileBins(
         tile_start=jnp.minimum(fine_start, capacity),

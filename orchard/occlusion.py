@@ -340,11 +340,11 @@ ALONE_TILE = 16  # tile size of the fruit-alone renders
 
 def alone_capacity(num_gaussians: int, side: int) -> int:
     """A (tile, Gaussian) buffer that no render of `num_gaussians` into a side x side crop can
-    overflow: every Gaussian in every fine tile, and SUBTILES x every coarse tile (the coarse
-    buffer is capacity // SUBTILES long; `gsplat_jax.binning.count_intersections`)."""
+    overflow: every Gaussian in every fine tile, and COARSE_SHARE x every coarse tile (the
+    coarse buffer is capacity // COARSE_SHARE long; `gsplat_jax.binning.count_intersections`)."""
     fine = binning.tile_grid(side, side, ALONE_TILE)
     coarse = binning.tile_grid(side, side, ALONE_TILE * binning.SUBTILES)
-    tiles = max(fine[0] * fine[1], binning.SUBTILES * coarse[0] * coarse[1])
+    tiles = max(fine[0] * fine[1], binning.COARSE_SHARE * coarse[0] * coarse[1])
     return rendering.round_up_capacity(tiles * num_gaussians)
 
 

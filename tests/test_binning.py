@@ -415,7 +415,7 @@ def test_overflow_is_reported_and_truncates_the_deepest():
 
     needed = int(binning.count_intersections(scene["means2d"], scene["radii"], 16, W, H))
     s = binning.SUBTILES
-    assert needed == max(candidates(16), s * candidates(16 * s))
+    assert needed == max(candidates(16), binning.COARSE_SHARE * candidates(16 * s))
     capacity = needed // 2
     full = bins_of(scene, 16, capacity=4096)
     cut = bins_of(scene, 16, capacity=capacity)
@@ -460,3 +460,20 @@ def test_depth_order_puts_visible_first_by_depth():
     expected = expected_first + np.flatnonzero(~visible).tolist()
     assert order.tolist() == expected
     assert order.tolist()[:6] == [9, 4, 1, 3, 6, 0]
+
+
+@pytest.mark.parametrize("fallback", [False, True])
+def test_depth_order_breaks_many_ties_by_index(monkeypatch, fallback):
+    """Groups of equal depths (up to ~50 Gaussians each) claim their positions in index order,
+    on the one-operand path and on the (key, index) sort used past 2^23 Gaussians."""
+    if fallback:
+        monkeypatch.setattr(binning, "_NAN_KEYS", 10)
+    rng = np.random.default_rng(3)
+    depths = rng.choice(np.float32([0.5, 1.0, 1.0 + 2**-20, 4.0, -2.0]), 240).astype(np.float32)
+    counts = rng.integers(0, 3, 240).astype(np.int32)
+    order = np.asarray(binning._depth_order(jnp.asarray(depths), jnp.asarray(counts)))
+    visible = (counts > 0) & (depths > 0)
+    first = np.lexsort((np.arange(240), depths))  # by depth, then index
+    expected_first = first[visible[first]]
+    np.testing.assert_array_equal(order[: visible.sum()], expected_first)
+    np.testing.assert_array_equal(np.sort(order[visible.sum() :]), np.flatnonzero(~visible))
