@@ -24,6 +24,7 @@ SUBTILES = 4  # fine tiles per coarse tile edge in the two-level binning
 COARSE_SHARE = 8
 _FIRST_NAN_KEY = 0x7F800001  # int32 bit patterns above +inf (NaNs): keys of hidden Gaussians
 _NAN_KEYS = 2**31 - 1 - _FIRST_NAN_KEY
+_CLAIM_ROUNDS = 8  # rounds of claims among equal depth keys before the pair sort takes over
 
 
 @jax.tree_util.register_dataclass
@@ -119,23 +120,36 @@ def _depth_order(depths, counts):
     bits = jax.lax.bitcast_convert_type(jax.lax.stop_gradient(depths), jnp.int32)
     # Positive floats order like their bit patterns (finite ones lie below 0x7F800000).
     shown = (counts > 0) & (depths > 0) & jnp.isfinite(depths)
-    if n > _NAN_KEYS:  # keys past the finite floats would not be unique
+
+    def pair_sort():
         keys = jnp.where(shown, bits, jnp.iinfo(jnp.int32).max)
         return jax.lax.sort((keys, iota), num_keys=1, is_stable=True)[1]
+
+    if n > _NAN_KEYS:  # keys past the finite floats would not be unique
+        return pair_sort()
     keys = jnp.where(shown, bits, _FIRST_NAN_KEY + iota)  # the others: unique, after
     slot = jnp.searchsorted(jax.lax.sort(keys), keys, side="left", method="scan")
     slot = slot.astype(jnp.int32)
 
     def claim(carry):  # the lowest index pending at a slot takes it; the others move on
-        slot, placed, _ = carry
+        rounds, slot, placed = carry
         want = jnp.where(placed, n, slot)
         owner = jnp.full((n + 1,), n, jnp.int32).at[want].min(iota, mode="promise_in_bounds")
         won = placed | (owner[slot] == iota)
-        return jnp.where(won, slot, slot + 1), won, jnp.all(won)
+        return rounds + 1, jnp.where(won, slot, slot + 1), won
 
-    placed = jnp.zeros((n,), bool)
-    slot, _, _ = jax.lax.while_loop(lambda c: ~c[2], claim, (slot, placed, jnp.asarray(False)))
-    return jnp.zeros((n,), jnp.int32).at[slot].set(iota, unique_indices=True)
+    # A key shared by k Gaussians takes k rounds; past CLAIM_ROUNDS (a plane facing the
+    # camera: thousands of equal depths) the pair sort is cheaper.
+    _, slot, placed = jax.lax.while_loop(
+        lambda c: (c[0] < _CLAIM_ROUNDS) & ~jnp.all(c[2]),
+        claim,
+        (jnp.int32(0), slot, jnp.zeros((n,), bool)),
+    )
+    return jax.lax.cond(
+        jnp.all(placed),
+        lambda: jnp.zeros((n,), jnp.int32).at[slot].set(iota, unique_indices=True),
+        pair_sort,
+    )
 
 
 def _tile_rect(tx, ty, tile_size, means):

@@ -462,12 +462,18 @@ def test_depth_order_puts_visible_first_by_depth():
     assert order.tolist()[:6] == [9, 4, 1, 3, 6, 0]
 
 
-@pytest.mark.parametrize("fallback", [False, True])
-def test_depth_order_breaks_many_ties_by_index(monkeypatch, fallback):
-    """Groups of equal depths (up to ~50 Gaussians each) claim their positions in index order,
-    on the one-operand path and on the (key, index) sort used past 2^23 Gaussians."""
-    if fallback:
-        monkeypatch.setattr(binning, "_NAN_KEYS", 10)
+@pytest.mark.parametrize(
+    "patch",
+    [
+        {"_CLAIM_ROUNDS": 1000},  # every tie claimed in rounds (groups of ~48)
+        {"_CLAIM_ROUNDS": 2},  # too many ties: the pair sort behind lax.cond
+        {"_NAN_KEYS": 10},  # past 2^23 Gaussians: the pair sort alone
+    ],
+)
+def test_depth_order_breaks_many_ties_by_index(monkeypatch, patch):
+    """Groups of equal depths take their positions in index order on each of the three paths."""
+    for name, value in patch.items():
+        monkeypatch.setattr(binning, name, value)
     rng = np.random.default_rng(3)
     depths = rng.choice(np.float32([0.5, 1.0, 1.0 + 2**-20, 4.0, -2.0]), 240).astype(np.float32)
     counts = rng.integers(0, 3, 240).astype(np.int32)
