@@ -203,10 +203,10 @@ def _backward_group(tiles, params, feats, bins, tiling, g, out, grads):
     g, out: [G, P, D] cotangent and forward output of the group's pixels. With w_j = a_j T_j
     and B_j the colour composited behind j, dL/da_j = T_j (g . f_j) - (g . B_j) / (1 - a_j),
     where g . B_j = g . out - g . (colour up to and including j), carried front to back.
-    The sums over a tile's pixels of d_sigma times (1, dx, dy, dx^2, dx dy, dy^2) come from
-    its moments against a basis of tile-local pixel coordinates, the same [P, 6] for every
-    tile, so that one matrix product replaces five reductions a step (12% of the backward on
-    CPU, measured on the garden scene at tile 8).
+    The sums over a tile's pixels of d_sigma times (dx, dy, dx^2, dx dy, dy^2), and of d_opac,
+    come from moments against a basis of tile-local pixel coordinates, the same [P, 6] for
+    every tile: one matrix product replaces six reductions a step (12% of the backward on CPU,
+    measured on the garden scene at tile 8).
     """
     px, py, inside = _pixel_centres(tiles, tiling)
     start, end = _tile_range(bins, tiles)
