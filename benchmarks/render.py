@@ -1,6 +1,6 @@
 """Renderer speed and memory on the shared garden scene, and how they scale.
 
-    python -m benchmarks.render [--out garden.png] [--repeats 5] [--no-scaling]
+    python -m benchmarks.render [--out garden.png] [--repeats 5] [--no-scaling] [--tile-size N]
 
 The garden scene (../shared/data/test_garden.npz): its 138,766 SfM points as Gaussians with a
 fixed seed (scales uniform in [0, 0.02), random unit quaternions, opacities uniform in [0, 1),
@@ -113,8 +113,14 @@ def main():
     parser.add_argument("--out", type=Path, help="write the garden render to this PNG")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--no-scaling", action="store_true", help="skip the scaling table")
-    parser.add_argument("--tile-size", type=int, default=16)
+    parser.add_argument(
+        "--tile-size", type=int, default=None,
+        help="tile edge in pixels (default: 8 on CPU, where smaller tiles walk shorter lists; "
+        "16, gsplat's and the API's default, elsewhere)",
+    )  # fmt: skip
     args = parser.parse_args()
+    if args.tile_size is None:
+        args.tile_size = 8 if jax.default_backend() == "cpu" else 16
     if not GARDEN.exists():
         raise SystemExit(f"error: {GARDEN} not found (the shared data folder beside the repo)")
 
