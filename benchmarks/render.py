@@ -25,6 +25,7 @@ import numpy as np
 
 from gsplat_jax import rasterization
 from gsplat_jax.camera import scale_intrinsics
+from gsplat_jax.rendering import fastest_tile_size
 
 GARDEN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "test_garden.npz"
 
@@ -120,7 +121,7 @@ def main():
     )  # fmt: skip
     args = parser.parse_args()
     if args.tile_size is None:
-        args.tile_size = 8 if jax.default_backend() == "cpu" else 16
+        args.tile_size = fastest_tile_size()
     if not GARDEN.exists():
         raise SystemExit(f"error: {GARDEN} not found (the shared data folder beside the repo)")
 

@@ -28,6 +28,14 @@ _STATIC = (
 )  # fmt: skip
 
 
+def fastest_tile_size() -> int:
+    """The tile edge that renders fastest on JAX's default backend: 8 on CPU, where smaller
+    tiles walk shorter lists (`benchmarks/render.py`: the garden scene's forward+backward
+    ~1.7x faster than at 16), else 16, gsplat's and `rasterization`'s default. Images are
+    the same at either size (each pixel composites the same Gaussians in the same order)."""
+    return 8 if jax.default_backend() == "cpu" else 16
+
+
 def default_capacity(num_gaussians: int) -> int:
     """Intersection buffer used under tracing when none is given: 16 tiles per Gaussian."""
     return max(1 << 12, 16 * num_gaussians)

@@ -186,10 +186,12 @@ def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None, rgb=Fa
             gaussians.means, gaussians.quats, gaussians.scales, gaussians.opacities,
             jnp.concatenate(feats, axis=1), jnp.asarray(camera.cam_from_world, jnp.float32),
             jnp.asarray(camera.K, jnp.float32), width=camera.width, height=camera.height,
-            render_mode="RGB+" + mode,
+            render_mode="RGB+" + mode, tile_size=rendering.fastest_tile_size(),
         )  # fmt: skip
     else:
-        out, alpha, _ = rendering.render(gaussians, camera, render_mode=mode)
+        out, alpha, _ = rendering.render(
+            gaussians, camera, render_mode=mode, tile_size=rendering.fastest_tile_size()
+        )
     out = np.asarray(out)
     depth = out[..., -1]
     weight = index = None

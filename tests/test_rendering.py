@@ -470,6 +470,21 @@ def test_jit_overflow_is_reported_and_retry_fixes_it(scene):
 # ------------------------------------------------------------------------ pytrees, vmap
 
 
+def test_tile_sizes_give_the_same_image(scene):
+    """Tiles of 8 (`fastest_tile_size` on CPU) and 16 px composite the same Gaussians in the
+    same order at every pixel: the same image, bit for bit, surface depth included."""
+    assert rendering.fastest_tile_size() == 8  # the tests run on CPU
+    kwargs = dict(
+        width=W, height=H, sh_degree=3, render_mode="RGB+SD", rasterize_mode="antialiased",
+        backgrounds=BACKGROUND,
+    )  # fmt: skip
+    # Tile 8 is a forward case above (compiled once); 16 with the same settings is not.
+    small = gsplat_jax.rasterization(*_args(scene, True), tile_size=8, **kwargs)
+    large = gsplat_jax.rasterization(*_args(scene, True), tile_size=16, **kwargs)
+    np.testing.assert_array_equal(small[0], large[0])
+    np.testing.assert_array_equal(small[1], large[1])
+
+
 def test_render_pytrees_equals_rasterization(scene):
     alive = np.ones(N, bool)
     alive[[0, 5, 27, 30]] = False  # dead slots, among them two of the opaque stack
