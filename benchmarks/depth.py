@@ -58,9 +58,7 @@ def main() -> None:
         interior = cv2.erode(fruit.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         (cam,) = scene_io.cameras(scene, [i])
         for mode in MODES:
-            depth, alpha, _ = rendering.render(
-                splat, cam, render_mode=mode, tile_size=rendering.fastest_tile_size()
-            )
+            depth, alpha, _ = rendering.render(splat, cam, render_mode=mode)
             depth, alpha = np.asarray(depth[..., 0]), np.asarray(alpha[..., 0])
             seen = (alpha >= 0.5) & (exact > 0) & (exact < 10.0) & (depth > 0)
             errors[(mode, "fruit")].append((depth - exact)[seen & interior])

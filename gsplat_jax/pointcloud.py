@@ -203,9 +203,7 @@ def render_colors(
     out = np.array(fallback, np.float32, copy=True)
     best = np.full(len(points), np.inf, np.float32)
     for cam in cameras:
-        img, _, _ = rendering.render(
-            gaussians, cam, render_mode="RGB+ED", tile_size=rendering.fastest_tile_size()
-        )
+        img, _, _ = rendering.render(gaussians, cam, render_mode="RGB+ED")
         img = np.asarray(img)
         rot = np.asarray(cam.cam_from_world, np.float64)[:3, :3]
         t = np.asarray(cam.cam_from_world, np.float64)[:3, 3]

@@ -249,9 +249,11 @@ def rasterization(
 def render(gaussians: Gaussians, camera: Camera, **kwargs):
     """`rasterization` of a `Gaussians` pytree (dead slots are invisible) into a `Camera`.
 
-    Uses the SH colours of `gaussians` up to `sh_degree` (default: all it holds).
+    Uses the SH colours of `gaussians` up to `sh_degree` (default: all it holds), with tiles
+    of `fastest_tile_size()` unless `tile_size` is given (the same image at any size).
     """
     kwargs.setdefault("sh_degree", gaussians.sh_degree)
+    kwargs.setdefault("tile_size", fastest_tile_size())
     return rasterization(
         gaussians.means,
         gaussians.quats,

@@ -146,9 +146,7 @@ def _check_depth_mode(config) -> str:
 
 def _render_depth(gaussians, camera: Camera, mode: str):
     """(depth [H, W] of render mode `mode` ('SD', 'MD' or 'ED'), alpha [H, W]) of a splat."""
-    depth, alpha, _ = rendering.render(
-        gaussians, camera, render_mode=mode, tile_size=rendering.fastest_tile_size()
-    )
+    depth, alpha, _ = rendering.render(gaussians, camera, render_mode=mode)
     return np.asarray(depth[..., 0], np.float32), np.asarray(alpha[..., 0], np.float32)
 
 
@@ -255,10 +253,7 @@ def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
                 depth = np.where(np.isfinite(sd.depth), sd.depth, 0.0)
                 alpha = sd.alpha
             else:
-                out, alpha, _ = rendering.render(
-                    tree_gs[tid], cam, render_mode="RGB+" + mode,
-                    tile_size=rendering.fastest_tile_size(),
-                )  # fmt: skip
+                out, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+" + mode)
                 rgb, depth, alpha = np.asarray(out[..., :3]), np.asarray(out[..., 3]), alpha[..., 0]
                 sd = occlusion.scene_depth(tree_gs[tid], cam, config.labels, fruits.owner)
             depth = np.where(np.asarray(alpha) >= config.masking.alpha_threshold, depth, 0.0)

@@ -189,9 +189,7 @@ def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None, rgb=Fa
             render_mode="RGB+" + mode, tile_size=rendering.fastest_tile_size(),
         )  # fmt: skip
     else:
-        out, alpha, _ = rendering.render(
-            gaussians, camera, render_mode=mode, tile_size=rendering.fastest_tile_size()
-        )
+        out, alpha, _ = rendering.render(gaussians, camera, render_mode=mode)
     out = np.asarray(out)
     depth = out[..., -1]
     weight = index = None

@@ -492,9 +492,11 @@ def test_render_pytrees_equals_rasterization(scene):
         scene["means"], scene["quats"], scene["scales"], scene["opacities"], scene["sh"], alive
     )
     cam = Camera(K=scene["K"], cam_from_world=scene["viewmat"], width=W, height=H)
-    # The configuration of a forward case above, so that nothing is compiled again.
+    # The configuration of a forward case above (tile 16), so that `direct` is not compiled
+    # again; `render` takes tiles of `fastest_tile_size()`, the same image.
     kwargs = dict(render_mode="RGB+D", rasterize_mode="antialiased", backgrounds=BACKGROUND)
-    render, alpha, _ = gsplat_jax.render(g, cam, **kwargs)
+    render, alpha, info = gsplat_jax.render(g, cam, **kwargs)
+    assert info["tile_size"] == rendering.fastest_tile_size()
     direct = gsplat_jax.rasterization(
         g.means, g.quats, g.scales, g.opacities, g.sh, scene["viewmat"], scene["K"],
         width=W, height=H, sh_degree=3, **kwargs,
