@@ -11,8 +11,10 @@ neutral F1), the issue's targets:
   constant-axis baseline (the better of the zero axis and the mean training axis); median
   angle error <= 15 deg on the fruits whose calyx pixel is visible;
 
-then the training throughput (samples per second, data loading included, compile and
-evaluations excluded) and, from the validation curve in WORKDIR/metrics.jsonl, the first
+and the axis line error (the angle between predicted and true axes with the calyx's side
+ignored, what the symmetric axis loss `loss.axis_loss='abs_cos'` can learn), then the
+training throughput (samples per second, data loading included, compile and evaluations
+excluded) and, from the validation curve in WORKDIR/metrics.jsonl, the first
 step and wall time at which each target (and all of them) held. Without --dataset it says how
 to build the default synthetic orchard's dataset.
 """
@@ -125,6 +127,8 @@ def main():
         )
         for name, (value, goal, ok) in targets(m).items():
             print(f"  {name:26s} {value:8.3f}  target {goal:34s} {'MET' if ok else 'missed'}")
+        line = float(m.get("axis_line_error_deg", float("nan")))
+        print(f"  {'axis line error deg':26s} {line:8.3f}  (the calyx's side ignored; no target)")
         prefix = f"eval/member_{k}/" if multi else "eval/"
         reached = time_to_targets(os.path.join(workdir, "metrics.jsonl"), prefix)
         for name, hit in reached.items():

@@ -332,6 +332,7 @@ def evaluate_records(
         "zero_axis_angle_error_deg": _mean(zero),
         "constant_axis_angle_error_deg": _mean(constant),
         "angle_error_calyx_visible_median_deg": _median(angle[calyx]),
+        "axis_line_error_deg": _mean(np.minimum(angle, 180.0 - angle)),
         "num_labels": num_labels,
         "num_predictions": num_pred,
         "score_threshold": t,
@@ -392,7 +393,9 @@ def evaluate(
     Returns a dict: f1, neutral_f1, precision, recall (the inside labels), position_error_mm,
     angle_error_deg (mean) and angle_error_median_deg, pitch_error_deg, yaw_error_deg (wrapped),
     zero_axis_angle_error_deg (axis (1, 0, 0), i.e. pitch = yaw = 0), constant_axis_angle_error_deg
-    (NaN without constant_axis), angle_error_calyx_visible_median_deg, num_labels,
+    (NaN without constant_axis), angle_error_calyx_visible_median_deg, axis_line_error_deg
+    (mean angle between the predicted and true axis lines, the calyx's side ignored: what the
+    symmetric axis loss 'abs_cos' can learn; at most 90), num_labels,
     num_predictions, score_threshold, best_threshold and best_f1 (F1 maximised over thresholds),
     per_bin (dict of [8] arrays: recall, position_error_mm, angle_error_deg, num_labels; edges
     [9]). Pose errors are over the matches to inside labels with score >= threshold; ratios with

@@ -140,6 +140,16 @@ def test_hand_case_pose_errors_and_baselines():
     # The axis (0, 0, 1) is pitch -90: 100 degrees from pitch 10.
     assert out["constant_axis_angle_error_deg"] == pytest.approx(100.0)
     assert np.isnan(metrics.evaluate([hand_image()], 0.85)["constant_axis_angle_error_deg"])
+    assert out["axis_line_error_deg"] == pytest.approx(expected)  # under 90: the same angle
+
+
+def test_axis_line_error_ignores_the_calyx_side():
+    labels = make_labels(LABEL_CENTERS[:2], [axis_deg(0, 0), axis_deg(0, 0)], [0.1, 0.1])
+    # Label 0 found pointing 150 degrees away (a line 30 degrees off), label 1 20 degrees off.
+    pred = make_predictions(LABEL_CENTERS[:2], [axis_deg(0, 150), axis_deg(20, 0)], [0.9, 0.9])
+    out = metrics.evaluate([(pred, labels)], occlusion_limit=0.85)
+    assert out["angle_error_deg"] == pytest.approx((150.0 + 20.0) / 2)
+    assert out["axis_line_error_deg"] == pytest.approx((30.0 + 20.0) / 2)
 
 
 def test_matched_axes():
