@@ -14,13 +14,18 @@ direction is treated as symmetric (config.loss.axis_loss = 'abs_cos').
 
 Second stage (model.refine.enabled): the refined boxes at the proposals (`refine_proposals`,
 the first max_proposals labels' centres moved at random) take the same DIoU and axis losses
-against the labels they were drawn from, over those inside the occlusion limit.
+against the labels they were drawn from, over those inside the occlusion limit. The refiner's
+quality logit, at those proposals and at the first stage's candidates the model appends, takes
+binary cross-entropy against a soft target (IoU-aware scoring, as in VarifocalNet): the IoU of
+the refined box with the valid label nearest its centre (given that label's orientation, no
+gradient); boxes overlapping a label over the occlusion limit are left out.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import optax
 
 
 def sigmoid_focal_loss(logits, targets, alpha: float, gamma: float):
@@ -33,15 +38,20 @@ def sigmoid_focal_loss(logits, targets, alpha: float, gamma: float):
     return alpha_t * (1 - p_t) ** gamma * ce
 
 
-def aligned_diou_loss(offset, size_a, size_b):
-    """DIoU loss of two boxes with the same orientation. offset: [..., 3] centre of a minus
-    centre of b in the boxes' frame; size_a, size_b: [..., 3] full extents -> [...]
-    1 - IoU + |offset|^2 / (diagonal of the enclosing box)^2."""
+def aligned_iou(offset, size_a, size_b):
+    """IoU of two boxes with the same orientation. offset: [..., 3] centre of a minus centre of
+    b in the boxes' frame; size_a, size_b: [..., 3] full extents -> [...]."""
     lo = jnp.maximum(offset - size_a / 2, -size_b / 2)
     hi = jnp.minimum(offset + size_a / 2, size_b / 2)
     inter = jnp.prod(jnp.maximum(hi - lo, 0.0), axis=-1)
     union = jnp.prod(size_a, -1) + jnp.prod(size_b, -1) - inter
-    iou = inter / jnp.maximum(union, 1e-12)
+    return inter / jnp.maximum(union, 1e-12)
+
+
+def aligned_diou_loss(offset, size_a, size_b):
+    """DIoU loss of two boxes with the same orientation (arguments of `aligned_iou`) -> [...]
+    1 - IoU + |offset|^2 / (diagonal of the enclosing box)^2."""
+    iou = aligned_iou(offset, size_a, size_b)
     enc = jnp.maximum(offset + size_a / 2, size_b / 2) - jnp.minimum(
         offset - size_a / 2, -size_b / 2
     )
@@ -82,6 +92,21 @@ def refine_proposals(batch, key, config):
     rc = config.model.refine
     centers = batch.gt_center[:, : rc.max_proposals]
     return centers + rc.proposal_noise_m * jax.random.normal(key, centers.shape)
+
+
+def quality_targets(refined, batch, include):
+    """Soft targets of the refiner's quality logits. refined: model.Refined [B, R]; include:
+    [B, M] labels inside the occlusion limit -> (target [B, R] in [0, 1], mask [B, R] bool): the
+    aligned IoU of each refined box with the valid label nearest its centre (0 without one),
+    masked out where the box overlaps that label and the label is over the limit."""
+    gt_valid = batch.gt_valid.astype(bool)
+    d2 = jnp.sum((refined.centers[:, :, None] - batch.gt_center[:, None]) ** 2, -1)  # [B, R, M]
+    j = jnp.argmin(jnp.where(gt_valid[:, None], d2, jnp.inf), axis=-1)  # [B, R]
+    rot, center, size = (_take(x, j) for x in (batch.gt_rotation, batch.gt_center, batch.gt_size))
+    delta = jnp.einsum("...ji,...j->...i", rot, refined.centers - center)
+    iou = aligned_iou(delta, jnp.exp(refined.log_size), size)
+    target = jax.lax.stop_gradient(jnp.where(_take(gt_valid, j), iou, 0.0))
+    return target, (target == 0) | _take(include, j)
 
 
 def _box_terms(center, log_size, axis, gt, mask, kind: str):
@@ -146,14 +171,19 @@ def loss_fn(outputs, batch, occlusion_limit, config):
     }
     if outputs.refined is not None:  # the refined boxes against the first R labels
         r = outputs.refined
-        n = r.centers.shape[1]
+        n = min(config.model.refine.max_proposals, batch.gt_center.shape[1])  # then candidates
         gt = [x[:, :n] for x in (batch.gt_center, batch.gt_rotation, batch.gt_size, batch.gt_axis)]
         r_box, r_axis, r_center, r_angle = _box_terms(
-            r.centers, r.log_size, r.axis, gt, include[:, :n], lc.axis_loss
+            r.centers[:, :n], r.log_size[:, :n], r.axis[:, :n], gt, include[:, :n], lc.axis_loss
         )
+        target, mask = quality_targets(r, batch, include)
+        bce = optax.sigmoid_binary_cross_entropy(r.quality, target)
+        r_quality = jnp.sum(jnp.where(mask, bce, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
         loss = loss + lc.refine_box_weight * r_box + lc.refine_axis_weight * r_axis
+        loss = loss + lc.refine_quality_weight * r_quality
         metrics.update({
             "loss": loss, "loss/refine_box": r_box, "loss/refine_axis": r_axis,
-            "refine_center_error_m": r_center, "refine_axis_error_deg": r_angle,
+            "loss/refine_quality": r_quality, "refine_center_error_m": r_center,
+            "refine_axis_error_deg": r_angle,
         })  # fmt: skip
     return loss, metrics

@@ -24,9 +24,11 @@ move its parameters in and out (pretrained weights, when someone has them).
 
 Second stage (model.refine.enabled; not in FRESHNet): `PatchRefiner` crops a metric RGB-D patch
 around each proposal from the full-resolution image (`crop_patches`; the batch's source_*
-fields) and predicts the box and axis again from it. Training proposals are label centres
-moved at random (`losses.refine_proposals`); at inference the first stage's candidates are
-refined before NMS (`train.make_forward`, `postprocess.with_refined`).
+fields) and predicts the box and axis again from it, with a quality logit (the IoU of its box
+with the fruit's) that rescores the candidates. Training proposals are label centres moved at
+random (`losses.refine_proposals`) and the first stage's best candidates; at inference the
+first stage's candidates are refined and rescored before NMS (`train.make_forward`,
+`postprocess.with_refined`).
 """
 
 from __future__ import annotations
@@ -81,8 +83,9 @@ def default_model_config() -> ml_collections.ConfigDict:
         prior_prob=0.01,
         # Second stage: an RGB-D patch of patch_m x patch_m metres around each proposal centre,
         # cropped from the data.source_size canvas at patch_px x patch_px, a CNN -> centre, size,
-        # axis (`PatchRefiner`). Trained on the max_proposals least occluded labels of a sample,
-        # their true centres moved by N(0, proposal_noise_m) per coordinate.
+        # axis and a quality logit (`PatchRefiner`). Its boxes train on the max_proposals least
+        # occluded labels of a sample, their true centres moved by N(0, proposal_noise_m) per
+        # coordinate; its quality also on the train_candidates best first-stage candidates.
         refine=dict(
             enabled=True,
             patch_m=0.16,
@@ -93,6 +96,7 @@ def default_model_config() -> ml_collections.ConfigDict:
             hidden=128,
             max_proposals=32,
             proposal_noise_m=0.01,
+            train_candidates=16,
         ),
     )
     c.loss = dict(
@@ -107,12 +111,15 @@ def default_model_config() -> ml_collections.ConfigDict:
         ignore_excluded=True,  # locations of fruits over the occlusion limit: no objectness.
         refine_box_weight=1.0,  # model.refine: DIoU and axis loss of the refined boxes.
         refine_axis_weight=1.0,
+        refine_quality_weight=1.0,  # its quality logit: BCE against the refined box's IoU.
     )
     c.post = dict(
         score_threshold=0.3,
         nms_iou=0.2,
         pre_nms_topk=128,
         max_detections=48,
+        # model.refine: score = first-stage score^(1 - w) * sigmoid(refiner quality)^w.
+        refine_score_weight=0.75,
     )
     return c
 
@@ -141,11 +148,13 @@ class Outputs:
 @dataclasses.dataclass(frozen=True)
 class Refined:
     """The refiner's boxes at R proposals per sample. centers: [B, R, 3] camera frame;
-    log_size: [B, R, 3] log full extents; axis: [B, R, 3] unit fruit axis."""
+    log_size: [B, R, 3] log full extents; axis: [B, R, 3] unit fruit axis; quality: [B, R]
+    logit of the refined box's IoU with the fruit it stands on (0 off fruits)."""
 
     centers: jax.Array
     log_size: jax.Array
     axis: jax.Array
+    quality: jax.Array
 
 
 def _gather(x, idx):
@@ -376,7 +385,8 @@ class PatchRefiner(nn.Module):
         h = jnp.concatenate([x.reshape(b, r, -1), ray], axis=-1)
         h = MLP((rc.hidden, rc.hidden))(h)
         offset, log_size, axis = BoxHead(rc.patch_m / 4, self.size_prior_m)(h)
-        return Refined(centers=centers + offset, log_size=log_size, axis=axis)
+        quality = nn.Dense(1, name="quality")(h)[..., 0]
+        return Refined(centers=centers + offset, log_size=log_size, axis=axis, quality=quality)
 
 
 def refine(config, params, batch, centers) -> Refined:
@@ -397,14 +407,15 @@ class FreshNet(nn.Module):
     """FreshNet. `config` is `default_model_config()` (or a config embedding it); fields under
     config.model. __call__(batch: data.Batch, train: bool, proposals [B, R, 3] or None) ->
     Outputs with Q = sa_centers[0], and `refined` at the proposals when model.refine.enabled
-    (initialising, the first max_proposals label centres stand in for them)."""
+    (initialising, the first max_proposals label centres stand in for them). Training, the
+    refiner also sees the first stage's N = refine.train_candidates highest-scoring candidate
+    centres (no gradient), appended: `refined` is then [B, R + N]."""
 
     config: ml_collections.ConfigDict
 
     @nn.compact
     def __call__(self, batch, train: bool = False, proposals=None) -> Outputs:
-        del train  # no dropout or batch statistics.
-        mc = self.config.model
+        mc = self.config.model  # no dropout or batch statistics: `train` adds candidates only.
         xyz, rgb = batch.points[..., :3], batch.points[..., 3:]
         valid = batch.point_valid.astype(bool)
         stride = int(np.prod(mc.image_strides))
@@ -454,6 +465,11 @@ class FreshNet(nn.Module):
         if mc.refine.enabled:
             if proposals is None and self.is_initializing():
                 proposals = batch.gt_center[:, : mc.refine.max_proposals]
+            if proposals is not None and train and mc.refine.train_candidates > 0:
+                centers = jax.lax.stop_gradient(up_xyz + offset)
+                score = jnp.where(up_valid, objectness, -jnp.inf)
+                _, top = jax.lax.top_k(jax.lax.stop_gradient(score), mc.refine.train_candidates)
+                proposals = jnp.concatenate([proposals, _gather(centers, top)], axis=1)
             if proposals is not None:
                 refined = PatchRefiner(mc.refine, mc.size_prior_m, name="refiner")(
                     batch.source_rgb, batch.source_depth, batch.K_source, proposals

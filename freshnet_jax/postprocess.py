@@ -1,9 +1,10 @@
 """FreshNet decoding: per-location predictions -> oriented boxes, jit-able 3D NMS.
 
 Static shapes throughout: the pre_nms_topk highest-scoring valid locations are kept
-(`candidates`; the refiner may replace their boxes, `with_refined`), greedy NMS runs over them
-with `lax.fori_loop` using the exact oriented 3D IoU (`freshnet_jax.geometry.iou_3d`), and the
-max_detections best survivors are returned with a validity mask (`suppress`).
+(`candidates`; the refiner may replace their boxes and rescore them, `with_refined`), greedy
+NMS runs over them with `lax.fori_loop` using the exact oriented 3D IoU
+(`freshnet_jax.geometry.iou_3d`), and the max_detections best survivors are returned with a
+validity mask (`suppress`).
 """
 
 from __future__ import annotations
@@ -82,14 +83,21 @@ def candidates(outputs, config) -> Detections:
     return Detections(centers=c, sizes=s, rotations=r, axes=a, scores=top, valid=v)
 
 
-def with_refined(cand: Detections, refined) -> Detections:
-    """Candidates whose boxes are replaced by the refiner's at their centres (model.Refined
-    [B, K]); scores and validity are kept."""
+def with_refined(cand: Detections, refined, score_weight: float) -> Detections:
+    """Candidates [B, K] whose boxes are replaced by the refiner's at their centres
+    (model.Refined [B, K]) and whose scores become score^(1 - w) * sigmoid(quality)^w with
+    w = score_weight, re-sorted by score (validity is kept; invalid ones stay last)."""
     rotations = geometry.rotation_from_axis(refined.axis, xnp=jnp)
-    return dataclasses.replace(
+    q = jax.nn.sigmoid(refined.quality)
+    scores = jnp.where(
+        cand.valid, jnp.maximum(cand.scores, 0.0) ** (1.0 - score_weight) * q**score_weight, -1.0
+    )
+    out = dataclasses.replace(
         cand, centers=refined.centers, sizes=jnp.exp(refined.log_size),
-        rotations=rotations, axes=rotations[..., :, 0],
+        rotations=rotations, axes=rotations[..., :, 0], scores=scores,
     )  # fmt: skip
+    _, order = jax.lax.top_k(scores, scores.shape[-1])
+    return jax.tree.map(lambda x: _take(x, order), out)
 
 
 def suppress(cand: Detections, config, iou_fn=None) -> Detections:

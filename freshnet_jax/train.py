@@ -166,12 +166,14 @@ def make_train_step(model, optimizer, schedule, loss_config, mesh: Mesh):
 
 def make_forward(model, config):
     """Jitted (stacked variables [M, ...], batch) -> `postprocess.Detections` [M, B, ...]: the
-    first stage's candidates, their boxes refined where model.refine.enabled, then NMS."""
+    first stage's candidates, their boxes refined and rescored where model.refine.enabled, then
+    NMS."""
 
     def member_candidates(v, batch):
         cand = postprocess.candidates(model.apply(v, batch, train=False), config)
         if config.model.refine.enabled:
-            cand = postprocess.with_refined(cand, refine(config, v["params"], batch, cand.centers))
+            refined = refine(config, v["params"], batch, cand.centers)
+            cand = postprocess.with_refined(cand, refined, config.post.refine_score_weight)
         return cand
 
     def forward(variables, batch):

@@ -134,10 +134,12 @@ def test_refine_losses_vanish_at_the_truth_and_respect_the_limit():
     outputs, batch = make_problem()
     c = loss_config()
     c.model.refine.update(enabled=True, max_proposals=2)
+    c.loss.refine_quality_weight = 0.0  # test_quality_targets_and_loss checks it
     exact = Refined(
         centers=jnp.asarray(batch.gt_center),
         log_size=jnp.log(jnp.asarray(batch.gt_size)),
         axis=jnp.asarray(batch.gt_axis),
+        quality=jnp.zeros((2, 2)),
     )
     base, m0 = losses.loss_fn(outputs, batch, 0.5, c)
     loss, m = losses.loss_fn(dataclass_replace(outputs, refined=exact), batch, 0.5, c)
@@ -149,7 +151,7 @@ def test_refine_losses_vanish_at_the_truth_and_respect_the_limit():
     wrong[:, 1] += [0.02, 0.0, 0.0]
     axis = np.asarray(exact.axis).copy()
     axis[:, 1] = -axis[:, 1]
-    off = Refined(centers=jnp.asarray(wrong), log_size=exact.log_size, axis=jnp.asarray(axis))
+    off = dataclass_replace(exact, centers=jnp.asarray(wrong), axis=jnp.asarray(axis))
     _, m = losses.loss_fn(dataclass_replace(outputs, refined=off), batch, 0.5, c)
     assert float(m["loss/refine_box"]) == pytest.approx(0.0, abs=1e-6)
     # ... and within the limit it is counted, the reversed axis as 1 - cos = 2 (averaged).
@@ -158,6 +160,36 @@ def test_refine_losses_vanish_at_the_truth_and_respect_the_limit():
     assert float(m["loss/refine_axis"]) == pytest.approx(1.0, rel=1e-5)
     assert float(m["refine_axis_error_deg"]) == pytest.approx(90.0, rel=1e-4)
     assert float(m["loss/refine_box"]) > 0.1
+
+
+def test_quality_targets_and_loss():
+    outputs, batch = make_problem()  # fruit 0 at 10%, fruit 1 at 60% occlusion; 8 cm cubes
+    c = loss_config()
+    c.model.refine.update(enabled=True, max_proposals=2)
+    # Proposals: the two labels, then candidates: fruit 0 shifted 2 cm along x (IoU 6 / 10),
+    # the occluded fruit 1 shifted 2 cm, a box 1 m from every fruit.
+    centers = np.concatenate([batch.gt_center, batch.gt_center + [0.02, 0, 0]], axis=1)
+    centers = np.concatenate([centers, [[[1.0, 1.0, 2.0]]] * 2], axis=1)  # [2, 5, 3]
+    refined = Refined(
+        centers=jnp.asarray(centers),
+        log_size=jnp.full((2, 5, 3), np.log(0.08)),
+        axis=jnp.zeros((2, 5, 3)),
+        quality=jnp.zeros((2, 5)),
+    )
+    include = jnp.asarray(batch.gt_occlusion <= 0.5)
+    target, mask = losses.quality_targets(refined, batch, include)
+    np.testing.assert_allclose(target[0], [1.0, 1.0, 0.6, 0.6, 0.0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(mask[0], [True, False, True, False, True])
+    _, m = losses.loss_fn(dataclass_replace(outputs, refined=refined), batch, 0.5, c)
+    p = 0.5  # sigmoid(0): the cross-entropy of each kept slot against its target
+    want = np.mean([-(t * np.log(p) + (1 - t) * np.log(1 - p)) for t in (1.0, 0.6, 0.0)])
+    assert float(m["loss/refine_quality"]) == pytest.approx(want, rel=1e-5)
+    good = dataclass_replace(refined, quality=jnp.asarray([[9.0, 0.0, 0.4, 0.0, -9.0]] * 2))
+    _, m_good = losses.loss_fn(dataclass_replace(outputs, refined=good), batch, 0.5, c)
+    assert float(m_good["loss/refine_quality"]) < float(m["loss/refine_quality"]) - 0.2
+    # Over the limit fruit 1 counts too (its own box: target 1).
+    _, mask = losses.quality_targets(refined, batch, jnp.ones((2, 2), bool))
+    assert bool(mask.all())
 
 
 def test_refine_proposals_are_noisy_label_centres():

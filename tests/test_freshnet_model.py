@@ -79,7 +79,7 @@ def refine_config():
     c.data.source_size = c.data.image_size
     c.model.refine.update(
         enabled=True, patch_px=8, channels=(8, 8), strides=(2, 2), groups=2, hidden=16,
-        max_proposals=3,
+        max_proposals=3, train_candidates=4,
     )  # fmt: skip
     return c
 
@@ -223,6 +223,7 @@ def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
     out = jax.jit(lambda v, b, q: net.apply(v, b, proposals=q))(variables, batch, proposals)
     r = out.refined
     assert r.centers.shape == r.log_size.shape == r.axis.shape == (2, 3, 3)
+    assert r.quality.shape == (2, 3)
     np.testing.assert_allclose(r.centers, proposals, atol=1e-6)  # zero-initialised offsets
     np.testing.assert_allclose(jnp.exp(r.log_size), c.model.size_prior_m, rtol=1e-5)
     np.testing.assert_allclose(jnp.linalg.norm(r.axis, axis=-1), 1.0, rtol=1e-5)
@@ -230,6 +231,12 @@ def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
     alone = refine(variables, batch, proposals)
     np.testing.assert_allclose(alone.axis, r.axis, rtol=1e-5, atol=1e-6)
     assert jax.eval_shape(net.apply, variables, batch).refined is None
+    # Training, the first stage's best candidates follow the proposals (no gradient).
+    n = c.model.refine.train_candidates
+    trained = jax.eval_shape(
+        lambda v: net.apply(v, batch, train=True, proposals=proposals), variables
+    )
+    assert trained.refined.quality.shape == (2, 3 + n)
     # The patches see the source image: changing it changes the axes.
     dark = dataclasses.replace(batch, source_rgb=batch.source_rgb // 2)
     moved = refine(variables, dark, proposals)
@@ -302,11 +309,12 @@ def test_loss_decreases_on_tiny_overfit(axis_loss, refine):
     if refine:
         assert last["loss/refine_axis"] < 0.5 * first["loss/refine_axis"]
         assert last["refine_center_error_m"] < first["refine_center_error_m"]
+        assert last["loss/refine_quality"] < first["loss/refine_quality"]
 
 
 def test_outputs_is_a_pytree():
     leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6))
     assert len(leaves) == len(dataclasses.fields(model.Outputs)) - 1  # refined: None
-    refined = model.Refined(*[jnp.zeros(1)] * 3)
+    refined = model.Refined(*[jnp.zeros(1)] * 4)
     leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6, refined=refined))
     assert len(leaves) == 6 + len(dataclasses.fields(model.Refined))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from freshnet_jax import geometry, postprocess
-from freshnet_jax.model import Outputs, default_model_config
+from freshnet_jax.model import Outputs, Refined, default_model_config
 
 
 def aligned_iou_numpy(ca, sa, cb, sb):
@@ -91,3 +91,30 @@ def test_decode_keeps_best_of_duplicates_and_pads():
     np.testing.assert_allclose(det.axes[0, 0], [0, 0, -1], atol=1e-6)
     np.testing.assert_allclose(det.sizes[0, 0], 0.08, rtol=1e-5)
     assert np.all(np.asarray(det.scores[0, 2:]) == 0)
+
+
+def test_with_refined_rescores_and_resorts():
+    # Three candidates sorted by first-stage score; the refiner rates the second best highest.
+    cand = postprocess.Detections(
+        centers=jnp.zeros((1, 3, 3)), sizes=jnp.ones((1, 3, 3)),
+        rotations=jnp.tile(jnp.eye(3), (1, 3, 1, 1)), axes=jnp.zeros((1, 3, 3)),
+        scores=jnp.asarray([[0.8, 0.5, -1.0]]), valid=jnp.asarray([[True, True, False]]),
+    )  # fmt: skip
+    axis = np.array([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]])
+    refined = Refined(
+        centers=jnp.asarray([[[0.0, 0, 1], [0, 0, 2], [0, 0, 3]]]),
+        log_size=jnp.log(jnp.full((1, 3, 3), 0.07)),
+        axis=jnp.asarray(axis),
+        quality=jnp.asarray([[-2.0, 2.0, 5.0]]),
+    )
+    q = 1 / (1 + np.exp(-np.array([-2.0, 2.0])))
+    out = postprocess.with_refined(cand, refined, 0.5)
+    np.testing.assert_allclose(out.scores[0, :2], np.sqrt([0.5 * q[1], 0.8 * q[0]]), rtol=1e-6)
+    assert float(out.scores[0, 2]) == -1.0 and not bool(out.valid[0, 2])  # invalid stays last
+    np.testing.assert_allclose(out.centers[0, :, 2], [2, 1, 3])
+    np.testing.assert_allclose(out.axes[0], axis[0, [1, 0, 2]], atol=1e-6)
+    np.testing.assert_allclose(out.sizes, 0.07, rtol=1e-6)
+    # Weight 0 keeps the first stage's scores and order.
+    out = postprocess.with_refined(cand, refined, 0.0)
+    np.testing.assert_allclose(out.scores[0, :2], [0.8, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(out.centers[0, :, 2], [1, 2, 3])
