@@ -53,14 +53,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         )  # fmt: skip
         c.data.source_size = (48, 64)
         c.model.refine.update(
-            patch_px=8,
-            channels=(8, 8),
-            strides=(2, 2),
-            groups=2,
-            hidden=8,
-            max_proposals=4,
+            patch_px=8, channels=(8, 8), strides=(2, 2), groups=2, hidden=8, max_proposals=4,
             train_candidates=4,
-        )
+        )  # fmt: skip
         c.post.update(score_threshold=0.0, pre_nms_topk=16, max_detections=8)  # detects at once
         c.max_steps = 6
         c.optimizer.warmup_steps = 2

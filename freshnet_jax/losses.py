@@ -94,6 +94,12 @@ def refine_proposals(batch, key, config):
     return centers + rc.proposal_noise_m * jax.random.normal(key, centers.shape)
 
 
+def _offset_in_box(center, box_center, box_rotation):
+    """center - box_center ([..., 3]) in the frame of the box's axes (box_rotation [..., 3, 3],
+    columns) -> [..., 3]: the offset `aligned_iou` and `aligned_diou_loss` take."""
+    return jnp.einsum("...ji,...j->...i", box_rotation, center - box_center)
+
+
 def quality_targets(refined, batch, include):
     """Soft targets of the refiner's quality logits. refined: model.Refined [B, R]; include:
     [B, M] labels inside the occlusion limit -> (target [B, R] in [0, 1], mask [B, R] bool): the
@@ -103,7 +109,7 @@ def quality_targets(refined, batch, include):
     d2 = jnp.sum((refined.centers[:, :, None] - batch.gt_center[:, None]) ** 2, -1)  # [B, R, M]
     j = jnp.argmin(jnp.where(gt_valid[:, None], d2, jnp.inf), axis=-1)  # [B, R]
     rot, center, size = (_take(x, j) for x in (batch.gt_rotation, batch.gt_center, batch.gt_size))
-    delta = jnp.einsum("...ji,...j->...i", rot, refined.centers - center)
+    delta = _offset_in_box(refined.centers, center, rot)
     iou = aligned_iou(delta, jnp.exp(refined.log_size), size)
     target = jax.lax.stop_gradient(jnp.where(_take(gt_valid, j), iou, 0.0))
     return target, (target == 0) | _take(include, j)
@@ -116,7 +122,7 @@ def _box_terms(center, log_size, axis, gt, mask, kind: str):
     gt_center, gt_rotation, gt_size, gt_axis = gt
     norm = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
     mean = lambda x: jnp.sum(jnp.where(mask, x, 0.0)) / norm  # noqa: E731
-    delta = jnp.einsum("...ji,...j->...i", gt_rotation, center - gt_center)
+    delta = _offset_in_box(center, gt_center, gt_rotation)
     diou = aligned_diou_loss(delta, jnp.exp(log_size), gt_size)
     cos = jnp.clip(jnp.sum(axis * gt_axis, -1), -1.0, 1.0)
     return (
