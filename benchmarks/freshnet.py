@@ -134,8 +134,9 @@ def main():
         for name, hit in reached.items():
             when = "never (validation)" if hit is None else f"step {hit[0]}, {hit[1]:.0f} s"
             print(f"  reached on validation: {name:26s} {when}")
-    sps = result["samples_per_second"]
-    print(f"\nthroughput {sps:.1f} samples/s (x{len(result['members'])} models), "
+    sps = result["samples_per_second"]  # None when a resumed run had no step left to take
+    rate = "n/a (no step taken in this run)" if sps is None else f"{sps:.1f} samples/s"
+    print(f"\nthroughput {rate} (x{len(result['members'])} models), "
           f"{result['steps']} steps, wall {wall:.0f} s")  # fmt: skip
 
 
