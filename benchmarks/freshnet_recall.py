@@ -5,10 +5,11 @@
 
 For every label of the split inside the test occlusion limit: its best 3D IoU with the member's
 detections (its best checkpoint, at the score threshold in its eval/test_metrics.json), and how
-many of the first stage's detection locations (the first model.sa_centers[0] points of the
-loader's cloud) lie inside its box grown by --margin-m on every side. Prints recall at IoU 0.5
-per occlusion bin, split by that count. The workdir keeps no config: --variant and --set must
-repeat the training run's (those of `benchmarks.freshnet`).
+many of the first stage's detection locations (the first `num_locations` points of the
+loader's cloud: model.sa_centers[0], or all of them at detection level 0) lie inside its box
+grown by --margin-m on every side. Prints recall at IoU 0.5 per occlusion bin, split by that
+count. The workdir keeps no config: --variant and --set must repeat the training run's (those
+of `benchmarks.freshnet`).
 """
 
 from __future__ import annotations
@@ -45,6 +46,11 @@ def locations_in_boxes(points, valid, num_locations: int, centers, sizes, rotati
     )  # fmt: skip
 
 
+def num_locations(config) -> int:
+    """How many of a sample's points are detection locations (`data.detection_level`)."""
+    return ([config.data.num_points] + list(config.model.sa_centers))[data.detection_level(config)]
+
+
 def label_rows(config, dataset, split: str, variables, threshold: float, margin: float):
     """[L, 3] rows (occlusion, locations in the box, best IoU at `threshold`) of the split's
     labels inside config.test_occlusion_limit. The clouds are the ones the detections came
@@ -67,7 +73,7 @@ def label_rows(config, dataset, split: str, variables, threshold: float, margin:
         keep = pred.scores >= threshold
         best = iou[keep].max(axis=0) if keep.any() else np.zeros(len(occ))
         counts = locations_in_boxes(
-            points, valid, config.model.sa_centers[0],
+            points, valid, num_locations(config),
             np.asarray(lab.center), np.asarray(lab.size), np.asarray(lab.rotation), margin,
         )  # fmt: skip
         rows += list(zip(occ[inside], counts[inside], best[inside], strict=True))
@@ -122,7 +128,7 @@ def main():
         threshold = float(json.load(f)["score_threshold"])
     dataset = read_dataset(args.dataset)
     rows = label_rows(config, dataset, args.split, members[args.member], threshold, args.margin_m)
-    limit, n = config.test_occlusion_limit, config.model.sa_centers[0]
+    limit, n = config.test_occlusion_limit, num_locations(config)
     print(f"{args.workdir} member {args.member}, {args.split} split, score threshold "
           f"{threshold:.3f}, labels up to {limit:.0%} occlusion, {n} locations, box margin "
           f"{args.margin_m * 1000:.0f} mm")  # fmt: skip

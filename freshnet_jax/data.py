@@ -65,8 +65,9 @@ class Batch:
       neighbors: tuple over levels l = 1..L of [B, N_l, k_l] int32: the k_l nearest valid
         points of level l - 1 (level 0 = all P points) to each level-l centre, nearest first.
         Level-l centres are the first N_l points (points are in random order, valid first).
-      interp: tuple over l = 1..L-1 of [B, N_l, 3] int32: the 3 nearest level-(l + 1) centres
-        of each level-l centre (feature propagation).
+      interp: tuple over l = D..L-1 of [B, N_l, 3] int32: the 3 nearest level-(l + 1) centres
+        of each level-l centre (feature propagation down to the detection level
+        D = L - len(model.fp_channels); N_0 = P).
       source_rgb: [B, Hs, Ws, 3] uint8, source_depth: [B, Hs, Ws] float32 metres (0 = none),
         K_source: [B, 3, 3]: the RGB-D at full resolution on a config.data.source_size canvas
         (`_source`), which the refiner crops (model.refine.enabled; None otherwise).
@@ -126,22 +127,37 @@ def neighborhoods(xyz, valid, config) -> dict:
     """The point backbone's grouping, computed here in numpy (see `Batch.neighbors`).
 
     xyz: [P, 3], valid: [P] bool (valid points first) -> dict(neighbors=tuple of [N_l, k_l],
-    interp=tuple of [N_l, 3]). Level-l centres are the first N_l = config.model.sa_centers[l-1]
-    points; k-NN and the 3-NN of feature propagation are exact (scipy cKDTree). Rotations,
-    flips and scaling of `augment` leave these neighbourhoods unchanged.
+    interp=tuple of [N_l, 3] for l = D..L-1, D = `detection_level(config)`). Level-l centres
+    are the first N_l = config.model.sa_centers[l-1] points (N_0 = P); k-NN and the 3-NN of
+    feature propagation are exact (scipy cKDTree). Rotations, flips and scaling of `augment`
+    leave these neighbourhoods unchanged.
     """
     centers = list(config.model.sa_centers)
     sizes = [len(xyz)] + centers
     if any(a < b for a, b in zip(sizes, sizes[1:], strict=False)):
         raise ValueError(f"model.sa_centers {centers} must not increase nor exceed {len(xyz)}")
-    neighbors, interp = [], []
-    for level, k in enumerate(config.model.sa_neighbors, start=1):
-        prev = sizes[level - 1]
-        neighbors.append(_knn_indices(xyz[:prev], valid[:prev], xyz[: sizes[level]], k))
-        if level < len(centers):
-            n, coarse = sizes[level], sizes[level + 1]
-            interp.append(_knn_indices(xyz[:coarse], valid[:coarse], xyz[:n], 3))
+    neighbors = [
+        _knn_indices(xyz[: sizes[level - 1]], valid[: sizes[level - 1]], xyz[: sizes[level]], k)
+        for level, k in enumerate(config.model.sa_neighbors, start=1)
+    ]
+    interp = [
+        _knn_indices(xyz[: sizes[level + 1]], valid[: sizes[level + 1]], xyz[: sizes[level]], 3)
+        for level in range(detection_level(config), len(centers))
+    ]
     return dict(neighbors=tuple(neighbors), interp=tuple(interp))
+
+
+def detection_level(config) -> int:
+    """The point level whose points are the detection locations: L - len(model.fp_channels)
+    (one feature propagation layer per level down from the coarsest, L = len(sa_centers)); 0
+    detects at every sampled point, 1 at the first set abstraction's centres."""
+    level = len(config.model.sa_centers) - len(config.model.fp_channels)
+    if level < 0:
+        raise ValueError(
+            f"model.fp_channels {tuple(config.model.fp_channels)}: at most one layer per level "
+            f"of model.sa_centers {tuple(config.model.sa_centers)} (and one to the points)"
+        )
+    return level
 
 
 def _sample_seed(sample_id: str, seed: int) -> int:
@@ -359,6 +375,7 @@ def _cached_sample(dataset, sample, config) -> dict:
                 config.data.to_dict(),
                 config.model.sa_centers,
                 config.model.sa_neighbors,
+                len(config.model.fp_channels),
                 config.model.refine.enabled,
             ],
             sort_keys=True,

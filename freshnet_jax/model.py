@@ -9,7 +9,9 @@ first axis points from the centre to the calyx; roll about it is not predicted).
 Point branch: PointNet++-style set abstraction, three levels (k-NN grouping with a radius mask,
 a shared layer, max pooling, an MLP per centre), then feature propagation (3-NN inverse distance
 interpolation) back to the first level, whose centres are the detection locations (TR3D's
-single assignment level). Level-l centres are the first N_l points of the randomly ordered cloud
+single assignment level), or with a third layer back to every sampled point
+(`data.detection_level`; with `post.candidate_cell_m` so that many locations on one fruit
+do not fill the candidates). Level-l centres are the first N_l points of the randomly ordered cloud
 (random sampling as in RandLA-Net, not farthest-point sampling) and the neighbour indices come
 with the batch (`data.neighborhoods`, exact k-NN by a k-d tree in the loader, cached with the
 sample): on the 2-core CPU, in-graph FPS (1024 of 8192 points) took 0.9 s and brute-force k-NN
@@ -42,6 +44,9 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from freshnet_jax import postprocess
+from freshnet_jax.data import detection_level
+
 
 def default_model_config() -> ml_collections.ConfigDict:
     """Every FreshNet field: data, augment, model, loss, post (decoding and NMS)."""
@@ -72,7 +77,10 @@ def default_model_config() -> ml_collections.ConfigDict:
         sa_neighbors=(16, 16, 16),
         sa_radius_m=(0.06, 0.2, 0.6),
         sa_channels=((32, 64), (64, 128), (128, 192)),
-        fp_channels=(128, 96),  # level 3 -> 2, level 2 -> 1.
+        # One feature propagation layer a level, from the coarsest down: (128, 96) ends at
+        # level 1, whose centres are the detection locations; a third layer (e.g.
+        # (128, 96, 96)) detects at every sampled point (`data.detection_level`).
+        fp_channels=(128, 96),
         image_channels=(16, 32, 48, 48),
         image_strides=(2, 2, 1, 1),  # product = stride of the sampled feature map.
         image_groups=4,
@@ -117,6 +125,9 @@ def default_model_config() -> ml_collections.ConfigDict:
         score_threshold=0.3,
         nms_iou=0.2,
         pre_nms_topk=128,
+        # Before the top-k, only the best location of each cell of this many metres of the
+        # predicted centres stays a candidate (`postprocess.voxel_peaks`; 0: all of them).
+        candidate_cell_m=0.0,
         max_detections=48,
         # model.refine: score = first-stage score^(1 - w) * sigmoid(refiner quality)^w.
         refine_score_weight=0.75,
@@ -406,10 +417,12 @@ def refine(config, params, batch, centers) -> Refined:
 class FreshNet(nn.Module):
     """FreshNet. `config` is `default_model_config()` (or a config embedding it); fields under
     config.model. __call__(batch: data.Batch, train: bool, proposals [B, R, 3] or None) ->
-    Outputs with Q = sa_centers[0], and `refined` at the proposals when model.refine.enabled
-    (initialising, the first max_proposals label centres stand in for them). Training, the
-    refiner also sees the first stage's N = refine.train_candidates highest-scoring candidate
-    centres (no gradient), appended: `refined` is then [B, R + N]."""
+    Outputs with Q = the detection level's size (sa_centers[0], or data.num_points with a
+    feature propagation layer per level), and `refined` at the proposals when
+    model.refine.enabled (initialising, the first max_proposals label centres stand in for
+    them). Training, the refiner also sees the first stage's N = refine.train_candidates
+    highest-scoring candidate centres (the best of their post.candidate_cell_m cells; no
+    gradient), appended: `refined` is then [B, R + N]."""
 
     config: ml_collections.ConfigDict
 
@@ -449,8 +462,9 @@ class FreshNet(nn.Module):
             c_feats = SetAbstraction(r, tuple(ch))(p_xyz, p_feats, p_valid, c_xyz, c_valid, nbr)
             levels.append((c_xyz, c_feats, c_valid))
         up_xyz, up_feats, up_valid = levels[-1]
+        finer = levels[detection_level(self.config) : -1][::-1]  # level L-1 down to D
         for (f_xyz, f_feats, f_valid), ch, idx in zip(
-            levels[-2:0:-1], mc.fp_channels, batch.interp[::-1], strict=True
+            finer, mc.fp_channels, batch.interp[::-1], strict=True
         ):
             up_feats = FeaturePropagation((ch,))(f_xyz, f_feats, up_xyz, up_feats, up_valid, idx)
             up_xyz, up_valid = f_xyz, f_valid
@@ -467,7 +481,10 @@ class FreshNet(nn.Module):
                 proposals = batch.gt_center[:, : mc.refine.max_proposals]
             if proposals is not None and train and mc.refine.train_candidates > 0:
                 centers = jax.lax.stop_gradient(up_xyz + offset)
-                score = jnp.where(up_valid, objectness, -jnp.inf)
+                peak = postprocess.voxel_peaks(
+                    centers, objectness, up_valid, self.config.post.candidate_cell_m
+                )
+                score = jnp.where(peak, objectness, -jnp.inf)
                 _, top = jax.lax.top_k(jax.lax.stop_gradient(score), mc.refine.train_candidates)
                 proposals = jnp.concatenate([proposals, _gather(centers, top)], axis=1)
             if proposals is not None:

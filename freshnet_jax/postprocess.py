@@ -72,15 +72,39 @@ def boxes_from_outputs(outputs):
 def candidates(outputs, config) -> Detections:
     """model.Outputs -> the K = min(post.pre_nms_topk, Q) highest-scoring locations as
     Detections [B, K] (sorted by score; valid: score >= post.score_threshold at a valid
-    location). Scores are sigmoid(objectness)."""
+    location that is the best of its post.candidate_cell_m cell). Scores are
+    sigmoid(objectness)."""
     pc = config.post
     centers, sizes, rotations, axes = boxes_from_outputs(outputs)
     scores = jax.nn.sigmoid(outputs.objectness)
     valid = outputs.location_valid.astype(bool) & (scores >= pc.score_threshold)
+    valid = voxel_peaks(centers, scores, valid, pc.candidate_cell_m)
     k = min(pc.pre_nms_topk, scores.shape[-1])
     top, idx = jax.lax.top_k(jnp.where(valid, scores, -1.0), k)  # [B, K]
     c, s, r, a, v = [_take(x, idx) for x in (centers, sizes, rotations, axes, valid)]
     return Detections(centers=c, sizes=s, rotations=r, axes=a, scores=top, valid=v)
+
+
+def voxel_peaks(centers, scores, valid, cell_m: float):
+    """centers: [B, Q, 3] predicted box centres; scores: [B, Q]; valid: [B, Q] bool -> [B, Q]
+    bool: in each sample, the valid location of highest score (the first on ties) in each cube
+    of side cell_m (a grid from the origin) that holds predicted centres; every valid one when
+    cell_m <= 0. Many locations on one fruit predict nearly one centre: this keeps one or a
+    few of them, so that a top-k leaves room for fruits with few locations."""
+    if cell_m <= 0:
+        return valid
+    return jax.vmap(lambda c, s, v: _voxel_peaks(c, s, v, cell_m))(centers, scores, valid)
+
+
+def _voxel_peaks(centers, scores, valid, cell_m: float):
+    """One sample of `voxel_peaks`: [Q, 3], [Q], [Q] -> [Q]."""
+    q = scores.shape[0]
+    ijk = jnp.floor(centers / cell_m).astype(jnp.int32)
+    rank = jnp.where(valid, -scores, jnp.inf)
+    order = jnp.lexsort((jnp.arange(q), rank, ijk[:, 2], ijk[:, 1], ijk[:, 0]))
+    s = ijk[order]
+    first = jnp.concatenate([jnp.ones((1,), bool), jnp.any(s[1:] != s[:-1], axis=-1)])
+    return valid & jnp.zeros((q,), bool).at[order].set(first)
 
 
 def with_refined(cand: Detections, refined, score_weight: float) -> Detections:

@@ -48,6 +48,24 @@ def test_neighborhoods_match_brute_force():
     np.testing.assert_array_equal(nb["interp"][0], np.argsort(d, axis=1)[:, :3])
 
 
+def test_neighborhoods_down_to_the_points():
+    """A third feature propagation layer detects at every point: its 3-NN among the level-1
+    centres join `interp` first; more layers than levels is an error naming the fields."""
+    c = small_config()
+    c.model.fp_channels = (8, 8, 8)
+    assert data.detection_level(c) == 0
+    rng = np.random.default_rng(1)
+    xyz = rng.normal(size=(40, 3))
+    valid = np.arange(40) < 30
+    nb = data.neighborhoods(xyz, valid, c)
+    assert [a.shape for a in nb["interp"]] == [(40, 3), (16, 3), (8, 3)]
+    d = np.linalg.norm(xyz[:, None] - xyz[None, :16], axis=-1)
+    np.testing.assert_array_equal(nb["interp"][0], np.argsort(d, axis=1)[:, :3])
+    c.model.fp_channels = (8, 8, 8, 8)
+    with pytest.raises(ValueError, match="fp_channels"):
+        data.neighborhoods(xyz, valid, c)
+
+
 def ellipsoid_sample(seed=0):
     """Three fruits: points on ellipsoids inscribed in their boxes (distinct extents, so a wrong
     rotation leaves points outside), one calyx point each, colours from a smooth image."""

@@ -187,6 +187,37 @@ def test_outputs_shapes_finite_unit_axes(fusion):
     assert 0.005 < float(p.mean()) < 0.02 and float(p.max()) < 0.1
 
 
+def test_detection_at_every_point():
+    """With a feature propagation layer per level (`data.detection_level` 0) the locations are
+    all the points, and the refiner's training candidates are the best-scoring locations of
+    distinct cells of their predicted centres (`postprocess.voxel_peaks`)."""
+    c = refine_config()
+    c.model.fp_channels = (32, 16, 16)
+    c.post.candidate_cell_m = 0.05
+    batch = make_batch(c)
+    net = model.FreshNet(c)
+    variables = init(net, batch)
+    proposals = batch.gt_center[:, :3]
+    out = jax.jit(lambda v, b: net.apply(v, b, train=True, proposals=proposals))(variables, batch)
+    p, n = c.data.num_points, c.model.refine.train_candidates
+    assert out.locations.shape == (2, p, 3) and out.objectness.shape == (2, p)
+    np.testing.assert_array_equal(out.locations, batch.points[..., :3])
+    assert out.refined.centers.shape == (2, 3 + n, 3)
+    centers = np.asarray(out.locations + out.center_offset)
+    expected = []
+    for b in range(2):  # best location per 5 cm cell, then the n best cells
+        best = {}
+        for i in np.flatnonzero(np.asarray(out.location_valid[b])):
+            key = tuple(np.floor(centers[b, i] / 0.05).astype(int))
+            if key not in best or out.objectness[b, i] > out.objectness[b, best[key]]:
+                best[key] = i
+        top = sorted(best.values(), key=lambda i: -float(out.objectness[b, i]))[:n]
+        expected.append(centers[b, top])
+    want = model.refine(c, variables["params"], batch, jnp.asarray(np.stack(expected)))
+    np.testing.assert_allclose(out.refined.centers[:, 3:], want.centers, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out.refined.quality[:, 3:], want.quality, rtol=1e-4, atol=1e-5)
+
+
 def test_crop_patches_on_a_plane():
     h, w, f = 40, 60, 50.0
     K = jnp.array([[f, 0, 30.0], [0, f, 20.0], [0, 0, 1]])

@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from benchmarks.freshnet_recall import locations_in_boxes, recall_table
+from benchmarks.freshnet_recall import locations_in_boxes, num_locations, recall_table
+from freshnet_jax.model import default_model_config
 
 
 def test_locations_in_a_rotated_box_by_hand():
@@ -25,6 +26,13 @@ def test_locations_in_a_rotated_box_by_hand():
     assert locations_in_boxes(*args, 0.011).tolist() == [3]
     far = locations_in_boxes(points, valid, 5, centers + 1.0, sizes, rot[None], 0.0)
     assert far.tolist() == [0]
+
+
+def test_num_locations_follows_the_detection_level():
+    c = default_model_config()
+    assert num_locations(c) == c.model.sa_centers[0] == 1024
+    c.model.fp_channels = (128, 96, 96)  # a layer down to the points
+    assert num_locations(c) == c.data.num_points == 8192
 
 
 def test_recall_table_counts_each_label_once():

@@ -93,6 +93,50 @@ def test_decode_keeps_best_of_duplicates_and_pads():
     assert np.all(np.asarray(det.scores[0, 2:]) == 0)
 
 
+def test_voxel_peaks_matches_reference():
+    """The best valid location of each cell of the predicted centres, against a dict loop;
+    cell 0 keeps every valid one."""
+    rng = np.random.default_rng(0)
+    centers = rng.uniform(-0.1, 0.1, (2, 200, 3)).astype(np.float32)
+    scores = rng.uniform(size=(2, 200)).astype(np.float32)
+    valid = rng.uniform(size=(2, 200)) > 0.2
+    got = np.asarray(
+        jax.jit(postprocess.voxel_peaks, static_argnums=3)(centers, scores, valid, 0.03)
+    )
+    for b in range(2):
+        best = {}
+        for i in np.flatnonzero(valid[b]):
+            key = tuple(np.floor(centers[b, i] / np.float32(0.03)).astype(int))
+            if key not in best or scores[b, i] > scores[b, best[key]]:
+                best[key] = i
+        np.testing.assert_array_equal(np.flatnonzero(got[b]), sorted(best.values()))
+    assert 20 < got.sum() < 300
+    np.testing.assert_array_equal(postprocess.voxel_peaks(centers, scores, valid, 0.0), valid)
+
+
+def test_candidates_one_per_cell():
+    """post.candidate_cell_m: of the first fruit's three nearby locations only the best stays a
+    candidate, so the top-k (here 2) reaches the second fruit."""
+    c = default_model_config()
+    c.post.update(score_threshold=0.1, pre_nms_topk=2, candidate_cell_m=0.05)
+    loc = np.array([[0.01, 0.01, 2.01], [0.02, 0.01, 2.01], [0.01, 0.02, 2.02], [0.51, 0, 2.01]])
+    outputs = Outputs(
+        locations=jnp.asarray(loc[None], jnp.float32),
+        location_valid=jnp.ones((1, 4), bool),
+        objectness=jnp.asarray([[2.0, 3.0, 1.0, 0.0]]),
+        center_offset=jnp.zeros((1, 4, 3)),
+        log_size=jnp.full((1, 4, 3), np.log(0.08)),
+        axis=jnp.tile(jnp.asarray([0.0, 0.0, 1.0]), (1, 4, 1)),
+    )
+    cand = postprocess.candidates(outputs, c)
+    np.testing.assert_allclose(cand.centers[0], loc[[1, 3]], atol=1e-6)
+    np.testing.assert_array_equal(cand.valid[0], [True, True])
+    c.post.candidate_cell_m = 0.0
+    np.testing.assert_allclose(
+        postprocess.candidates(outputs, c).centers[0], loc[[1, 0]], atol=1e-6
+    )
+
+
 def test_with_refined_rescores_and_resorts():
     # Three candidates sorted by first-stage score; the refiner rates the second best highest.
     cand = postprocess.Detections(
