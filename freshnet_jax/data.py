@@ -37,6 +37,7 @@ BATCH_FIELDS = (
     "gt_occlusion",
     "gt_valid",
     "gt_calyx_visible",
+    "gt_calyx",
     "neighbors",
     "interp",
     "source_rgb",
@@ -62,6 +63,7 @@ class Batch:
       gt_occlusion: [B, M] occlusion rate in [0, 1].
       gt_valid: [B, M] bool, a label is present.
       gt_calyx_visible: [B, M] bool.
+      gt_calyx: [B, M] x 3 calyx points, camera frame (`calyx_points`).
       neighbors: tuple over levels l = 1..L of [B, N_l, k_l] int32: the k_l nearest valid
         points of level l - 1 (level 0 = all P points) to each level-l centre, nearest first.
         Level-l centres are the first N_l points (points are in random order, valid first).
@@ -84,6 +86,7 @@ class Batch:
     gt_occlusion: jax.Array
     gt_valid: jax.Array
     gt_calyx_visible: jax.Array
+    gt_calyx: jax.Array
     neighbors: tuple
     interp: tuple
     source_rgb: jax.Array | None = None
@@ -164,9 +167,27 @@ def _sample_seed(sample_id: str, seed: int) -> int:
     return zlib.crc32(f"{seed}:{sample_id}".encode())
 
 
-def _pad_labels(labels, max_labels: int) -> dict:
-    """Labels (L instances) -> gt_* arrays padded to M = max_labels. When L > M the M least
-    occluded labels are kept."""
+def calyx_points(center, axis, size, calyx_uv, K) -> np.ndarray:
+    """Camera-frame calyx points [L, 3] of labels (center [L, 3], unit axis [L, 3], size
+    [L, 3], calyx_uv [L, 2] pixel, pixel centres at +0.5; K [3, 3]): the point c + t a of each
+    fruit's axis line nearest the ray through its calyx pixel (the calyx lies on both), t
+    clipped to [0, size[:, 0]]. Where the ray is within 10 degrees of the line's direction (the
+    calyx faces the camera or away; its pixel then hardly depends on t) t = size[:, 0] / 2."""
+    c, a = np.asarray(center, np.float64), np.asarray(axis, np.float64)
+    uv = np.asarray(calyx_uv, np.float64).reshape(-1, 2)
+    ray = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(K).T
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    b = np.sum(a * ray, 1)
+    denom = 1.0 - b**2
+    t = (b * np.sum(ray * c, 1) - np.sum(a * c, 1)) / np.maximum(denom, 1e-12)
+    extent = np.asarray(size, np.float64).reshape(-1, 3)[:, 0]
+    t = np.where(denom > np.sin(np.radians(10.0)) ** 2, np.clip(t, 0.0, extent), extent / 2)
+    return c + t[:, None] * a
+
+
+def _pad_labels(labels, max_labels: int, K) -> dict:
+    """Labels (L instances) of an image with intrinsics K [3, 3] -> gt_* arrays padded to
+    M = max_labels. When L > M the M least occluded labels are kept."""
     order = np.argsort(np.asarray(labels.occlusion), kind="stable")[:max_labels]
     n = len(order)
     out = dict(
@@ -177,6 +198,7 @@ def _pad_labels(labels, max_labels: int) -> dict:
         gt_occlusion=np.ones((max_labels,), np.float32),
         gt_valid=np.zeros((max_labels,), bool),
         gt_calyx_visible=np.zeros((max_labels,), bool),
+        gt_calyx=np.zeros((max_labels, 3), np.float32),
     )
     out["gt_center"][:n] = np.asarray(labels.center)[order]
     out["gt_size"][:n] = np.asarray(labels.size)[order]
@@ -185,6 +207,8 @@ def _pad_labels(labels, max_labels: int) -> dict:
     out["gt_occlusion"][:n] = np.asarray(labels.occlusion)[order]
     out["gt_valid"][:n] = True
     out["gt_calyx_visible"][:n] = np.asarray(labels.calyx_visible, bool)[order]
+    calyx = calyx_points(labels.center, labels.axis, labels.size, labels.calyx_uv, K)
+    out["gt_calyx"][:n] = calyx.reshape(-1, 3)[order]
     return out
 
 
@@ -247,7 +271,7 @@ def load_sample(dataset, sample, config) -> dict:
         out.update(_source(rgb, depth, K, dc.source_size))
     out.update(neighborhoods(points[:, :3], point_valid, config))
     out["K_image"] = K_image.astype(np.float32)
-    out.update(_pad_labels(labels, dc.max_labels))
+    out.update(_pad_labels(labels, dc.max_labels, K))
     return out
 
 
@@ -270,13 +294,14 @@ def _warp_image(image, H, interpolation=cv2.INTER_LINEAR):
 def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     """Random augmentation of one sample dict, transforming points, image and labels together.
 
-    In order: rotation by U(-rotate_deg, rotate_deg) about the camera z axis (points, boxes and
-    axes rotate; the image is warped by K R K^-1 so that projections stay consistent); a
-    horizontal flip with probability flip_prob (x -> -x, the image mirrored, cx -> Wi - cx; a
-    box rotation S R is a reflection, so its third column is negated to stay right-handed with
-    the reflected axis first); scaling about the camera centre by U(scale_min, scale_max)
-    (points, centres and sizes scale, the image is unchanged since projections are); Gaussian
-    xyz jitter of jitter_m; brightness scaling U(1 - b, 1 + b) of point colours and image.
+    In order: rotation by U(-rotate_deg, rotate_deg) about the camera z axis (points, boxes,
+    axes and calyces rotate; the image is warped by K R K^-1 so that projections stay
+    consistent); a horizontal flip with probability flip_prob (x -> -x, the image mirrored,
+    cx -> Wi - cx; a box rotation S R is a reflection, so its third column is negated to stay
+    right-handed with the reflected axis first); scaling about the camera centre by
+    U(scale_min, scale_max) (points, centres, calyces and sizes scale, the image is unchanged
+    since projections are); Gaussian xyz jitter of jitter_m; brightness scaling
+    U(1 - b, 1 + b) of point colours and image.
     The refiner's source RGB-D, when present, is warped and mirrored as the image (depth by
     nearest neighbour) and its depths scaled. Point order, and so `neighborhoods`, is
     preserved. Returns a new dict; the input is not modified.
@@ -291,6 +316,7 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     rot = out["gt_rotation"].astype(np.float64)
     axis = out["gt_axis"].astype(np.float64)
     size = out["gt_size"].astype(np.float64)
+    calyx = out["gt_calyx"].astype(np.float64)
     image = out["image"]
     source = sample.get("source_rgb") is not None
     if source:
@@ -299,7 +325,7 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
 
     if ac.rotate_deg > 0:
         R = _rotation_z(np.radians(rng.uniform(-ac.rotate_deg, ac.rotate_deg)))
-        xyz, center, axis = xyz @ R.T, center @ R.T, axis @ R.T
+        xyz, center, axis, calyx = xyz @ R.T, center @ R.T, axis @ R.T, calyx @ R.T
         rot = np.einsum("ij,mjk->mik", R, rot)
         image = _warp_image(image, K @ R @ np.linalg.inv(K))
         if source:
@@ -308,7 +334,7 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
             src_depth = _warp_image(src_depth, Hs, cv2.INTER_NEAREST)
     if rng.uniform() < ac.flip_prob:
         S = np.diag([-1.0, 1.0, 1.0])
-        xyz, center, axis = xyz @ S, center @ S, axis @ S
+        xyz, center, axis, calyx = xyz @ S, center @ S, axis @ S, calyx @ S
         rot = np.einsum("ij,mjk->mik", S, rot) * np.array([1.0, 1.0, -1.0])
         image = image[:, ::-1].copy()
         K = _mirrored_K(K, image.shape[1])
@@ -316,7 +342,7 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
             src_rgb, src_depth = src_rgb[:, ::-1].copy(), src_depth[:, ::-1].copy()
             Ks = _mirrored_K(Ks, src_rgb.shape[1])
     scale = rng.uniform(ac.scale_min, ac.scale_max)
-    xyz, center, size = xyz * scale, center * scale, size * scale
+    xyz, center, size, calyx = xyz * scale, center * scale, size * scale, calyx * scale
     if ac.jitter_m > 0:
         xyz = xyz + rng.normal(0.0, ac.jitter_m, xyz.shape)
     gain = rng.uniform(1.0 - ac.brightness, 1.0 + ac.brightness)
@@ -328,6 +354,7 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     out["K_image"] = K.astype(np.float32)
     out["gt_center"], out["gt_rotation"] = center.astype(np.float32), rot.astype(np.float32)
     out["gt_axis"], out["gt_size"] = axis.astype(np.float32), size.astype(np.float32)
+    out["gt_calyx"] = calyx.astype(np.float32)
     if source:
         out["source_rgb"] = np.clip(src_rgb * gain, 0, 255).astype(np.uint8)
         out["source_depth"] = (src_depth * scale).astype(np.float32)

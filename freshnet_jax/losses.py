@@ -18,7 +18,9 @@ against the labels they were drawn from, over those inside the occlusion limit. 
 quality logit, at those proposals and at the first stage's candidates the model appends, takes
 binary cross-entropy against a soft target (IoU-aware scoring, as in VarifocalNet): the IoU of
 the refined box with the valid label nearest its centre (given that label's orientation, no
-gradient); boxes overlapping a label over the occlusion limit are left out.
+gradient); boxes overlapping a label over the occlusion limit are left out. With
+model.refine.calyx_keypoint, the calyx point the refiner finds takes an L1 loss against the
+label's calyx where it shows, and its visibility logit a cross-entropy (`calyx_terms`).
 """
 
 from __future__ import annotations
@@ -192,4 +194,30 @@ def loss_fn(outputs, batch, occlusion_limit, config):
             "loss/refine_quality": r_quality, "refine_center_error_m": r_center,
             "refine_axis_error_deg": r_angle,
         })  # fmt: skip
+        if r.calyx is not None:
+            r_calyx, r_visible, r_calyx_error = calyx_terms(r, batch, include, n, config)
+            loss = loss + lc.refine_calyx_weight * (r_calyx + r_visible)
+            metrics.update({
+                "loss": loss, "loss/refine_calyx": r_calyx, "loss/refine_calyx_visible": r_visible,
+                "refine_calyx_error_m": r_calyx_error,
+            })  # fmt: skip
     return loss, metrics
+
+
+def calyx_terms(refined, batch, include, n: int, config):
+    """(calyx loss, visibility loss, calyx error m) of the refiner's calyx points at its first n
+    proposals (those drawn from the first n labels) against the labels' calyces: the L1
+    distance in units of the prior radius (model.size_prior_m / 2) over the included labels
+    whose calyx shows, and binary cross-entropy of the visibility logit over all included."""
+    shows = include[:, :n] & batch.gt_calyx_visible[:, :n].astype(bool)
+    delta = refined.calyx[:, :n] - batch.gt_calyx[:, :n]
+    l1 = jnp.sum(jnp.abs(delta), -1) / (0.5 * config.model.size_prior_m)
+    norm = jnp.maximum(jnp.sum(shows), 1).astype(jnp.float32)
+    calyx = jnp.sum(jnp.where(shows, l1, 0.0)) / norm
+    error = jnp.sum(jnp.where(shows, jnp.sqrt(jnp.sum(delta**2, -1) + 1e-12), 0.0)) / norm
+    bce = optax.sigmoid_binary_cross_entropy(
+        refined.calyx_visible[:, :n], shows.astype(jnp.float32)
+    )
+    count = jnp.maximum(jnp.sum(include[:, :n]), 1).astype(jnp.float32)
+    visible = jnp.sum(jnp.where(include[:, :n], bce, 0.0)) / count
+    return calyx, visible, error

@@ -30,7 +30,10 @@ fields) and predicts the box and axis again from it, with a quality logit (the I
 with the fruit's) that rescores the candidates. Training proposals are label centres moved at
 random (`losses.refine_proposals`) and the first stage's best candidates; at inference the
 first stage's candidates are refined and rescored before NMS (`train.make_forward`,
-`postprocess.with_refined`).
+`postprocess.with_refined`). With model.refine.calyx_keypoint it also finds the calyx in the
+patch (`CalyxHeatmap`, a soft-argmax over the patch's surface points: `calyx_from_heatmap`) and
+predicts whether it shows; the axis then points from the refined centre to that point, blended
+with the regressed axis by the visibility.
 """
 
 from __future__ import annotations
@@ -105,6 +108,9 @@ def default_model_config() -> ml_collections.ConfigDict:
             max_proposals=32,
             proposal_noise_m=0.01,
             train_candidates=16,
+            # A calyx heatmap over the patch (`CalyxHeatmap`): where the calyx shows, the axis
+            # points from the refined centre to the point it finds (`calyx_from_heatmap`).
+            calyx_keypoint=False,
         ),
     )
     c.loss = dict(
@@ -120,6 +126,9 @@ def default_model_config() -> ml_collections.ConfigDict:
         refine_box_weight=1.0,  # model.refine: DIoU and axis loss of the refined boxes.
         refine_axis_weight=1.0,
         refine_quality_weight=1.0,  # its quality logit: BCE against the refined box's IoU.
+        # model.refine.calyx_keypoint: L1 of the found calyx point (in prior radii) where the
+        # calyx shows, and BCE of its visibility logit.
+        refine_calyx_weight=1.0,
     )
     c.post = dict(
         score_threshold=0.3,
@@ -160,12 +169,16 @@ class Outputs:
 class Refined:
     """The refiner's boxes at R proposals per sample. centers: [B, R, 3] camera frame;
     log_size: [B, R, 3] log full extents; axis: [B, R, 3] unit fruit axis; quality: [B, R]
-    logit of the refined box's IoU with the fruit it stands on (0 off fruits)."""
+    logit of the refined box's IoU with the fruit it stands on (0 off fruits). With
+    model.refine.calyx_keypoint (None without): calyx [B, R, 3] the calyx point found in the
+    patch, calyx_visible [B, R] the logit that the calyx shows (then `axis` leans on it)."""
 
     centers: jax.Array
     log_size: jax.Array
     axis: jax.Array
     quality: jax.Array
+    calyx: jax.Array | None = None
+    calyx_visible: jax.Array | None = None
 
 
 def _gather(x, idx):
@@ -388,16 +401,84 @@ class PatchRefiner(nn.Module):
         patches = jax.vmap(lambda *a: crop_patches(*a, rc.patch_m, rc.patch_px))(
             source_rgb, source_depth, K_source, centers
         )
-        x = patches.reshape((b * r,) + patches.shape[2:])
+        flat = patches.reshape((b * r,) + patches.shape[2:])
+        x, maps = flat, []
         for i, (c, s) in enumerate(zip(rc.channels, rc.strides, strict=True)):
             x = Conv3x3(c, s, name=f"Conv_{i}")(x)
             x = nn.relu(nn.GroupNorm(num_groups=rc.groups)(x))
+            maps.append(x)
         ray = centers / jnp.sqrt(jnp.sum(centers**2, -1, keepdims=True) + 1e-12)
         h = jnp.concatenate([x.reshape(b, r, -1), ray], axis=-1)
         h = MLP((rc.hidden, rc.hidden))(h)
         offset, log_size, axis = BoxHead(rc.patch_m / 4, self.size_prior_m)(h)
         quality = nn.Dense(1, name="quality")(h)[..., 0]
-        return Refined(centers=centers + offset, log_size=log_size, axis=axis, quality=quality)
+        out = Refined(centers=centers + offset, log_size=log_size, axis=axis, quality=quality)
+        if not rc.calyx_keypoint:
+            return out
+        if len(maps) < 2:
+            raise ValueError(
+                f"model.refine.calyx_keypoint needs two or more refiner layers, got channels "
+                f"{tuple(rc.channels)}"
+            )
+        logits = CalyxHeatmap(16, rc.groups, name="calyx_heatmap")(
+            maps[0], maps[1], h.reshape(b * r, -1)
+        )
+        rel = calyx_from_heatmap(logits, flat)
+        calyx = centers + rel.reshape(b, r, 3) * (0.5 * rc.patch_m)
+        visible = nn.Dense(1, name="calyx_visible")(h)[..., 0]
+        # The axis towards the found calyx where it shows (no gradient into the centre: the box
+        # losses alone move it), the regressed one where it does not, blended by visibility.
+        to_calyx = calyx - jax.lax.stop_gradient(out.centers)
+        to_calyx = to_calyx / jnp.sqrt(jnp.sum(to_calyx**2, -1, keepdims=True) + 1e-12)
+        p = jax.nn.sigmoid(visible)[..., None]
+        blend = p * to_calyx + (1.0 - p) * axis
+        blend = blend / jnp.sqrt(jnp.sum(blend**2, -1, keepdims=True) + 1e-12)
+        return dataclasses.replace(out, axis=blend, calyx=calyx, calyx_visible=visible)
+
+
+class CalyxHeatmap(nn.Module):
+    """Calyx heatmap logits of the refiner's patches at its first feature map's resolution: the
+    second map plus the patch's global features through a 3x3 convolution, upsampled to the
+    first map and joined with it, then two 1x1 layers (a small U-Net step; a 3x3 convolution at
+    the fine level would cost more than the rest of the refiner).
+
+    fine: [N, h, w, C0], coarse: [N, h', w', C1] (h = s h' or less: 'SAME' strides), h:
+    [N, D] -> [N, h, w] logits. channels: the width of its layers."""
+
+    channels: int
+    groups: int
+
+    @nn.compact
+    def __call__(self, fine, coarse, h):
+        c = self.channels
+        y = nn.Dense(c)(coarse) + nn.Dense(c)(h)[:, None, None, :]
+        y = nn.relu(nn.GroupNorm(num_groups=self.groups)(Conv3x3(c, 1)(nn.relu(y))))
+        y = nn.Dense(c)(y)
+        sh, sw = -(-fine.shape[1] // coarse.shape[1]), -(-fine.shape[2] // coarse.shape[2])
+        y = jnp.repeat(jnp.repeat(y, sh, axis=1), sw, axis=2)[:, : fine.shape[1], : fine.shape[2]]
+        y = nn.relu(nn.GroupNorm(num_groups=self.groups)(y + nn.Dense(c)(fine)))
+        return nn.Dense(1)(y)[..., 0]
+
+
+def calyx_from_heatmap(logits, patches):
+    """Soft-argmax of calyx heatmaps over the patches' surface points (integral regression).
+
+    logits: [N, h, w] over cells of f x f patch samples (f = P / h); patches: [N, P, P, 7]
+    (`crop_patches`) -> [N, 3]: the softmax-weighted mean of the cells' mean back-projected
+    point (relative to the patch centre, in units of patch_m / 2), over cells with depth; a
+    convex combination of observed surface points (zeros for a patch with no depth at all)."""
+    n, hc, wc = logits.shape
+    p = patches.shape[1]
+    if p % hc or p % wc or p // hc != p // wc:
+        raise ValueError(f"a {p} x {p} patch does not split into {hc} x {wc} heatmap cells")
+    f = p // hc
+    valid = patches[..., 6].reshape(n, hc, f, wc, f)
+    rel = patches[..., 3:6].reshape(n, hc, f, wc, f, 3)
+    count = jnp.sum(valid, axis=(2, 4))
+    cell = jnp.sum(rel * valid[..., None], axis=(2, 4)) / jnp.maximum(count, 1.0)[..., None]
+    w = jax.nn.softmax(jnp.where(count > 0, logits, -1e9).reshape(n, -1), axis=-1)
+    w = jnp.where(jnp.any(count > 0, axis=(1, 2))[:, None], w, 0.0)
+    return jnp.einsum("nk,nkc->nc", w, cell.reshape(n, -1, 3))
 
 
 def refine(config, params, batch, centers) -> Refined:

@@ -103,8 +103,32 @@ def ellipsoid_sample(seed=0):
         gt_occlusion=np.zeros(3, np.float32),
         gt_valid=np.ones(3, bool),
         gt_calyx_visible=np.ones(3, bool),
+        gt_calyx=xyz[calyx].astype(np.float32),
     )
     return sample, np.array(fruit), np.array(calyx)
+
+
+def test_calyx_points_recover_the_calyx_from_its_pixel():
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 480.0, 240.0], [0.0, 0.0, 1.0]])
+    center = np.array([[0.1, -0.05, 1.5], [0.0, 0.0, 2.0], [-0.2, 0.1, 1.2], [0.0, 0.0, 1.0]])
+    axis = np.array([[0.0, 1.0, 0.0], [0.6, 0.0, -0.8], [-0.2, 0.1, 1.2], [0.0, 0.8, -0.6]])
+    axis[2] += [0.05, 0.0, 0.0]
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    size = np.array([[0.08, 0.07, 0.07], [0.09, 0.08, 0.08], [0.07, 0.07, 0.07], [0.08] * 3])
+    calyx = center + [[0.037], [0.04], [0.03], [0.036]] * axis
+    uv = calyx @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    got = data.calyx_points(center, axis, size, uv, K)
+    np.testing.assert_allclose(got[[0, 1, 3]], calyx[[0, 1, 3]], atol=1e-9)
+    # Fruit 2's axis runs along its ray (2.3 deg off): the box's half extent stands in, and
+    # its pixel is the calyx's to within 0.1 px.
+    np.testing.assert_allclose(got[2], center[2] + 0.035 * axis[2], atol=1e-12)
+    p = got[2] @ K.T
+    np.testing.assert_allclose(p[:2] / p[2], uv[2], atol=0.1)
+    # A pixel whose ray passes the axis line behind the centre clips to the centre.
+    behind = (center[0] - 0.03 * axis[0]) @ K.T
+    got = data.calyx_points(center[:1], axis[:1], size[:1], behind[None, :2] / behind[2], K)
+    np.testing.assert_allclose(got, center[:1], atol=1e-12)
 
 
 def bilinear(image, uv):
@@ -136,6 +160,7 @@ def test_augment_keeps_points_in_boxes_axes_at_calyces_and_image_consistent(flip
         np.testing.assert_allclose(R[:, 0], out["gt_axis"][m], atol=1e-6)
         local = (xyz[fruit == m] - out["gt_center"][m]) @ R
         assert np.all(np.abs(local) <= out["gt_size"][m] / 2 + 1e-5)
+        np.testing.assert_allclose(out["gt_calyx"][m], xyz[calyx[m]], atol=1e-6)
         to_calyx = xyz[calyx[m]] - out["gt_center"][m]
         to_calyx /= np.linalg.norm(to_calyx)
         np.testing.assert_allclose(to_calyx, out["gt_axis"][m], atol=1e-5)

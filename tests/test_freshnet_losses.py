@@ -89,6 +89,7 @@ def make_problem(axis_sign=1.0):
         gt_occlusion=np.tile([0.1, 0.6], (b, 1)),
         gt_valid=np.ones((b, 2), bool),
         gt_calyx_visible=np.ones((b, 2), bool),
+        gt_calyx=np.tile(centers + 0.04 * axes, (b, 1, 1)),
         neighbors=(),
         interp=(),
     )
@@ -160,6 +161,40 @@ def test_refine_losses_vanish_at_the_truth_and_respect_the_limit():
     assert float(m["loss/refine_axis"]) == pytest.approx(1.0, rel=1e-5)
     assert float(m["refine_axis_error_deg"]) == pytest.approx(90.0, rel=1e-4)
     assert float(m["loss/refine_box"]) > 0.1
+
+
+def test_calyx_terms_hand_values_and_masks():
+    """The calyx loss is the L1 distance in prior radii over included labels whose calyx shows;
+    the visibility cross-entropy covers every included label."""
+    outputs, batch = make_problem()  # fruit 0 at 10%, fruit 1 at 60% occlusion
+    c = loss_config()
+    c.model.refine.update(enabled=True, max_proposals=2, calyx_keypoint=True)
+    c.loss.refine_quality_weight = 0.0
+    shown = np.array([[True, True], [False, True]])
+    batch = dataclass_replace(batch, gt_calyx_visible=shown)
+    calyx = np.asarray(batch.gt_calyx).copy()
+    calyx[0, 0] += [0.003, -0.004, 0.0]  # 5 mm off, L1 7 mm
+    calyx[1, 0] += [0.05, 0.0, 0.0]  # its calyx does not show: not counted
+    calyx[:, 1] += [0.0, 0.0, 0.1]  # fruit 1 is over the 0.5 limit
+    exact = Refined(
+        centers=jnp.asarray(batch.gt_center),
+        log_size=jnp.log(jnp.asarray(batch.gt_size)),
+        axis=jnp.asarray(batch.gt_axis),
+        quality=jnp.zeros((2, 2)),
+        calyx=jnp.asarray(calyx),
+        calyx_visible=jnp.asarray([[20.0, 0.0], [0.0, 0.0]]),
+    )
+    base, _ = losses.loss_fn(outputs, batch, 0.5, c)
+    loss, m = losses.loss_fn(dataclass_replace(outputs, refined=exact), batch, 0.5, c)
+    assert float(m["loss/refine_calyx"]) == pytest.approx(0.007 / 0.0375, rel=1e-4)
+    assert float(m["refine_calyx_error_m"]) == pytest.approx(0.005, rel=1e-4)
+    # Visibility: logit 20 for a shown calyx (~0) and 0 for a hidden one (log 2), over 2 labels.
+    assert float(m["loss/refine_calyx_visible"]) == pytest.approx(np.log(2.0) / 2, rel=1e-4)
+    want = float(base) + 0.007 / 0.0375 + np.log(2.0) / 2
+    assert float(loss) == pytest.approx(want, rel=1e-5)
+    # Within the limit fruit 1's 10 cm counts too (L1 0.1 m, over 3 shown calyces).
+    _, m = losses.loss_fn(dataclass_replace(outputs, refined=exact), batch, 1.0, c)
+    assert float(m["loss/refine_calyx"]) == pytest.approx((0.007 + 0.2) / 3 / 0.0375, rel=1e-4)
 
 
 def test_quality_targets_and_loss():

@@ -64,7 +64,9 @@ def scene(rng, config):
     labels.center, labels.size = centers, np.full((3, 3), 0.08)
     labels.rotation, labels.axis = rotation_from_axis(axes), axes
     labels.occlusion, labels.calyx_visible = np.zeros(3), np.ones(3, bool)
-    s.update(data._pad_labels(labels, dc.max_labels))
+    calyx = (centers + 0.04 * axes) @ K.T
+    labels.calyx_uv = calyx[:, :2] / calyx[:, 2:]
+    s.update(data._pad_labels(labels, dc.max_labels, K))
     s.update(data.neighborhoods(xyz, s["point_valid"], config))
     if config.model.refine.enabled:  # the refiner's RGB-D: the image and a z-buffer of the points
         depth = np.full((hi, wi), np.inf, np.float32)
@@ -274,6 +276,70 @@ def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
     assert float(jnp.abs(moved.axis - r.axis).max()) > 1e-4
 
 
+def test_calyx_from_heatmap_matches_reference():
+    rng = np.random.default_rng(0)
+    n, p, h = 3, 8, 4
+    patches = rng.normal(size=(n, p, p, 7)).astype(np.float32)
+    valid = rng.uniform(size=(n, p, p)) < 0.6
+    valid[0, :2, :2] = False  # cell (0, 0) of patch 0 has no depth
+    valid[2] = False  # patch 2 has none at all
+    patches[..., 6] = valid
+    patches[..., 3:6] *= valid[..., None]  # `crop_patches` zeroes points without depth
+    logits = rng.normal(size=(n, h, h)).astype(np.float32) * 2
+    logits[0, 0, 0] = 40.0  # the peak falls on a cell without depth: ignored
+    got = np.asarray(model.calyx_from_heatmap(jnp.asarray(logits), jnp.asarray(patches)))
+    for i in range(n):
+        num, den = np.zeros(3), 0.0
+        for a in range(h):
+            for b in range(h):
+                v = valid[i, 2 * a : 2 * a + 2, 2 * b : 2 * b + 2]
+                if v.any():
+                    pts = patches[i, 2 * a : 2 * a + 2, 2 * b : 2 * b + 2, 3:6][v]
+                    num += np.exp(logits[i, a, b]) * pts.mean(0)
+                    den += np.exp(logits[i, a, b])
+        want = num / den if den else np.zeros(3)
+        np.testing.assert_allclose(got[i], want, rtol=1e-4, atol=1e-5)
+    # A sharp peak on a cell with depth returns that cell's mean point.
+    logits[1, 2, 3] = 60.0
+    got = model.calyx_from_heatmap(jnp.asarray(logits), jnp.asarray(patches))
+    v = valid[1, 4:6, 6:8]
+    np.testing.assert_allclose(got[1], patches[1, 4:6, 6:8, 3:6][v].mean(0), rtol=1e-5)
+    with pytest.raises(ValueError, match="heatmap cells"):
+        model.calyx_from_heatmap(jnp.zeros((1, 3, 3)), jnp.asarray(patches[:1]))
+
+
+def test_refiner_calyx_keypoint_leans_the_axis_on_the_found_calyx():
+    c = refine_config()
+    c.model.refine.calyx_keypoint = True
+    batch = make_batch(c)
+    variables = init(model.FreshNet(c), batch)
+    params = variables["params"]
+    proposals = batch.gt_center[:, :3] + 0.01
+    refine = jax.jit(lambda p, q: model.refine(c, p, batch, q))
+
+    def with_visibility(bias):
+        p = jax.tree.map(lambda x: x, params)
+        p["refiner"]["calyx_visible"]["bias"] = jnp.full((1,), bias)
+        return refine(p, proposals)
+
+    shown, hidden = with_visibility(30.0), with_visibility(-30.0)
+    assert shown.calyx.shape == (2, 3, 3) and shown.calyx_visible.shape == (2, 3)
+    to_calyx = shown.calyx - shown.centers
+    to_calyx /= jnp.linalg.norm(to_calyx, axis=-1, keepdims=True)
+    np.testing.assert_allclose(shown.axis, to_calyx, atol=1e-5)
+    # Hidden, the axis is the refiner's regressed one: the refiner without the keypoint head
+    # (same parameters but the head's) gives it.
+    off = refine_config()
+    plain = {k: v for k, v in params["refiner"].items() if not k.startswith("calyx")}
+    alone = model.refine(off, {"refiner": plain}, batch, proposals)
+    assert alone.calyx is None
+    np.testing.assert_allclose(hidden.axis, alone.axis, atol=1e-5)
+    np.testing.assert_allclose(hidden.centers, alone.centers, atol=1e-6)
+    # The calyx is a mean of observed points: within the patch's reach of its proposal.
+    half = 0.5 * c.model.refine.patch_m
+    assert float(jnp.abs(shown.calyx - proposals).max()) <= 2 * half + 1e-6
+
+
 def test_bad_fusion_is_a_value_error():
     c = tiny_config("sum")
     with pytest.raises(ValueError, match="fusion"):
@@ -346,6 +412,9 @@ def test_loss_decreases_on_tiny_overfit(axis_loss, refine):
 def test_outputs_is_a_pytree():
     leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6))
     assert len(leaves) == len(dataclasses.fields(model.Outputs)) - 1  # refined: None
-    refined = model.Refined(*[jnp.zeros(1)] * 4)
+    refined = model.Refined(*[jnp.zeros(1)] * 4)  # calyx, calyx_visible: None
+    leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6, refined=refined))
+    assert len(leaves) == 6 + 4
+    refined = model.Refined(*[jnp.zeros(1)] * len(dataclasses.fields(model.Refined)))
     leaves = jax.tree.leaves(model.Outputs(*[jnp.zeros(1)] * 6, refined=refined))
     assert len(leaves) == 6 + len(dataclasses.fields(model.Refined))
