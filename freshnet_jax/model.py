@@ -110,7 +110,7 @@ def default_model_config() -> ml_collections.ConfigDict:
             train_candidates=16,
             # A calyx heatmap over the patch (`CalyxHeatmap`): where the calyx shows, the axis
             # points from the refined centre to the point it finds (`calyx_from_heatmap`).
-            calyx_keypoint=False,
+            calyx_keypoint=True,
         ),
     )
     c.loss = dict(
@@ -128,7 +128,7 @@ def default_model_config() -> ml_collections.ConfigDict:
         refine_quality_weight=1.0,  # its quality logit: BCE against the refined box's IoU.
         # model.refine.calyx_keypoint: L1 of the found calyx point (in prior radii) where the
         # calyx shows, and BCE of its visibility logit.
-        refine_calyx_weight=1.0,
+        refine_calyx_weight=0.25,  # 1.0: calyx-visible angle as good, detection 0.04 worse
     )
     c.post = dict(
         score_threshold=0.3,

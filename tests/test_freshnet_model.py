@@ -309,8 +309,7 @@ def test_calyx_from_heatmap_matches_reference():
 
 
 def test_refiner_calyx_keypoint_leans_the_axis_on_the_found_calyx():
-    c = refine_config()
-    c.model.refine.calyx_keypoint = True
+    c = refine_config()  # the keypoint is on by default
     batch = make_batch(c)
     variables = init(model.FreshNet(c), batch)
     params = variables["params"]
@@ -330,6 +329,7 @@ def test_refiner_calyx_keypoint_leans_the_axis_on_the_found_calyx():
     # Hidden, the axis is the refiner's regressed one: the refiner without the keypoint head
     # (same parameters but the head's) gives it.
     off = refine_config()
+    off.model.refine.calyx_keypoint = False
     plain = {k: v for k, v in params["refiner"].items() if not k.startswith("calyx")}
     alone = model.refine(off, {"refiner": plain}, batch, proposals)
     assert alone.calyx is None
