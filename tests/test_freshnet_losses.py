@@ -190,7 +190,7 @@ def test_calyx_terms_hand_values_and_masks():
     assert float(m["refine_calyx_error_m"]) == pytest.approx(0.005, rel=1e-4)
     # Visibility: logit 20 for a shown calyx (~0) and 0 for a hidden one (log 2), over 2 labels.
     assert float(m["loss/refine_calyx_visible"]) == pytest.approx(np.log(2.0) / 2, rel=1e-4)
-    want = float(base) + 0.007 / 0.0375 + np.log(2.0) / 2
+    want = float(base) + c.loss.refine_calyx_weight * (0.007 / 0.0375 + np.log(2.0) / 2)
     assert float(loss) == pytest.approx(want, rel=1e-5)
     # Within the limit fruit 1's 10 cm counts too (L1 0.1 m, over 3 shown calyces).
     _, m = losses.loss_fn(dataclass_replace(outputs, refined=exact), batch, 1.0, c)
