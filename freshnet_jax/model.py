@@ -181,6 +181,11 @@ class Refined:
     calyx_visible: jax.Array | None = None
 
 
+def _unit(v):
+    """v: [..., 3] -> v / |v| (a zero vector stays zero)."""
+    return v / jnp.sqrt(jnp.sum(v**2, -1, keepdims=True) + 1e-12)
+
+
 def _gather(x, idx):
     """x: [B, P, ...], idx: [B, ...] -> x gathered per batch element."""
     return jax.vmap(lambda a, i: a[i])(x, idx)
@@ -342,8 +347,7 @@ class BoxHead(nn.Module):
             kernel_init=nn.initializers.zeros,
             bias_init=nn.initializers.constant(np.log(self.size_prior_m)),
         )(h)
-        axis = nn.Dense(3)(h)
-        axis = axis / jnp.sqrt(jnp.sum(axis**2, -1, keepdims=True) + 1e-12)
+        axis = _unit(nn.Dense(3)(h))
         return offset, log_size, axis
 
 
@@ -407,7 +411,7 @@ class PatchRefiner(nn.Module):
             x = Conv3x3(c, s, name=f"Conv_{i}")(x)
             x = nn.relu(nn.GroupNorm(num_groups=rc.groups)(x))
             maps.append(x)
-        ray = centers / jnp.sqrt(jnp.sum(centers**2, -1, keepdims=True) + 1e-12)
+        ray = _unit(centers)
         h = jnp.concatenate([x.reshape(b, r, -1), ray], axis=-1)
         h = MLP((rc.hidden, rc.hidden))(h)
         offset, log_size, axis = BoxHead(rc.patch_m / 4, self.size_prior_m)(h)
@@ -428,19 +432,18 @@ class PatchRefiner(nn.Module):
         visible = nn.Dense(1, name="calyx_visible")(h)[..., 0]
         # The axis towards the found calyx where it shows (no gradient into the centre: the box
         # losses alone move it), the regressed one where it does not, blended by visibility.
-        to_calyx = calyx - jax.lax.stop_gradient(out.centers)
-        to_calyx = to_calyx / jnp.sqrt(jnp.sum(to_calyx**2, -1, keepdims=True) + 1e-12)
+        to_calyx = _unit(calyx - jax.lax.stop_gradient(out.centers))
         p = jax.nn.sigmoid(visible)[..., None]
-        blend = p * to_calyx + (1.0 - p) * axis
-        blend = blend / jnp.sqrt(jnp.sum(blend**2, -1, keepdims=True) + 1e-12)
+        blend = _unit(p * to_calyx + (1.0 - p) * axis)
         return dataclasses.replace(out, axis=blend, calyx=calyx, calyx_visible=visible)
 
 
 class CalyxHeatmap(nn.Module):
     """Calyx heatmap logits of the refiner's patches at its first feature map's resolution: the
     second map plus the patch's global features through a 3x3 convolution, upsampled to the
-    first map and joined with it, then two 1x1 layers (a small U-Net step; a 3x3 convolution at
-    the fine level would cost more than the rest of the refiner).
+    first map and joined with it, then 1x1 layers (a small U-Net step; with 3x3 convolutions at
+    both levels, 48 and 32 channels wide, the training step took 1.35x the keypoint-free one,
+    against 1.13-1.17x now).
 
     fine: [N, h, w, C0], coarse: [N, h', w', C1] (h = s h' or less: 'SAME' strides), h:
     [N, D] -> [N, h, w] logits. channels: the width of its layers."""
