@@ -26,11 +26,24 @@ from orchard import synthetic_world as sw
 
 try:
     from embreex import mesh_construction as _embree_mesh
+    from embreex import rtcore as _embree_core
     from embreex import rtcore_scene as _embree_scene
 
     HAVE_EMBREE = True
 except ImportError:  # pragma: no cover - exercised only where embreex is missing
     HAVE_EMBREE = False
+
+_EMBREE_DEVICE = None
+
+
+def _embree_device():
+    """The process's one Embree device. A scene made without one opens its own device, and
+    about a thousand live devices crash the process (the per-fruit scenes of a 24-tree orchard
+    did)."""
+    global _EMBREE_DEVICE
+    if _EMBREE_DEVICE is None:
+        _EMBREE_DEVICE = _embree_core.EmbreeDevice()
+    return _EMBREE_DEVICE
 
 
 class Intersector:
@@ -42,7 +55,7 @@ class Intersector:
         local = (np.asarray(vertices, np.float64) - self.origin).astype(np.float32)
         faces = np.ascontiguousarray(faces, dtype=np.int32)
         if HAVE_EMBREE:
-            self._scene = _embree_scene.EmbreeScene()
+            self._scene = _embree_scene.EmbreeScene(_embree_device())
             if len(faces):
                 _embree_mesh.TriangleMesh(self._scene, np.ascontiguousarray(local), faces)
         else:

@@ -122,3 +122,17 @@ def test_tree_alone_render_lets_everything_else_through(hole_scene):
     np.testing.assert_array_equal(alone.depth[seen], full.depth[seen])
     with pytest.raises(ValueError, match="no tree 3"):
         renderer.render(K, np.eye(4), W, H, tree=3)
+
+
+def test_many_live_intersectors_share_one_device():
+    # A scene per fruit stays cached for a whole capture; with a device per scene, ~1,000 live
+    # scenes crashed the process (a 24-tree orchard). Each must still answer its own mesh.
+    v = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    f = np.array([[0, 1, 2]])
+    scenes_ = [sr.Intersector(v + [0.0, 0.0, 0.001 * i], f, np.zeros(3)) for i in range(1500)]
+    origins = np.array([[0.25, 0.25, -1.0]])
+    dirs = np.array([[0.0, 0.0, 1.0]])
+    for i in (0, 777, 1499):
+        face, t, _, _ = scenes_[i].first_hit(origins, dirs)
+        assert face[0] == 0
+        assert t[0] == pytest.approx(1.0 + 0.001 * i, abs=1e-5)
