@@ -22,6 +22,7 @@ from collections.abc import Iterator
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -44,6 +45,7 @@ BATCH_FIELDS = (
     "source_depth",
     "K_source",
 )
+MIRROR = np.array([-1.0, 1.0, 1.0], np.float32)  # x -> -x: the camera frame mirrored left-right
 
 
 @jax.tree_util.register_dataclass
@@ -333,7 +335,7 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
             src_rgb = _warp_image(src_rgb, Hs)
             src_depth = _warp_image(src_depth, Hs, cv2.INTER_NEAREST)
     if rng.uniform() < ac.flip_prob:
-        S = np.diag([-1.0, 1.0, 1.0])
+        S = np.diag(MIRROR).astype(np.float64)
         xyz, center, axis, calyx = xyz @ S, center @ S, axis @ S, calyx @ S
         rot = np.einsum("ij,mjk->mik", S, rot) * np.array([1.0, 1.0, -1.0])
         image = image[:, ::-1].copy()
@@ -363,11 +365,39 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
 
 
 def _mirrored_K(K, width: int):
-    """Intrinsics of the image mirrored left-right (x -> -x in the camera frame)."""
-    K = K.copy()
-    K[0, 2] = width - K[0, 2]
-    K[0, 1] = -K[0, 1]
-    return K
+    """Intrinsics [..., 3, 3] (numpy or jax) of the image mirrored left-right: pixel u ->
+    width - u for the point x -> -x in the camera frame (fx stays, skew and cx change)."""
+    u_flip = np.array([[-1.0, 0.0, width], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    return u_flip @ K @ np.diag(MIRROR)
+
+
+def mirror_batch(batch: Batch) -> Batch:
+    """The batch mirrored left-right (jit-able): augment's flip without its randomness. Points
+    and ground truth have x -> -x (box rotations S R with the third column negated), the image
+    and the refiner's source RGB-D are mirrored and their intrinsics follow (`_mirrored_K`).
+    Point order, and so `neighbors` and `interp`, is unchanged: location q of the mirrored
+    batch is the mirror image of location q of the batch."""
+
+    s = jnp.asarray(MIRROR)
+    points = jnp.concatenate([batch.points[..., :3] * s, batch.points[..., 3:]], -1)
+    out = dataclasses.replace(
+        batch,
+        points=points,
+        image=batch.image[:, :, ::-1],
+        K_image=_mirrored_K(batch.K_image, batch.image.shape[2]),
+        gt_center=batch.gt_center * s,
+        gt_rotation=s[:, None] * batch.gt_rotation * jnp.array([1.0, 1.0, -1.0]),
+        gt_axis=batch.gt_axis * s,
+        gt_calyx=batch.gt_calyx * s,
+    )
+    if batch.source_rgb is not None:
+        out = dataclasses.replace(
+            out,
+            source_rgb=batch.source_rgb[:, :, ::-1],
+            source_depth=batch.source_depth[:, :, ::-1],
+            K_source=_mirrored_K(batch.K_source, batch.source_rgb.shape[2]),
+        )
+    return out
 
 
 _augment_sample = augment  # `batches` takes a flag named `augment`.

@@ -140,6 +140,9 @@ def default_model_config() -> ml_collections.ConfigDict:
         max_detections=48,
         # model.refine: score = first-stage score^(1 - w) * sigmoid(refiner quality)^w.
         refine_score_weight=0.75,
+        # Test-time flip: both stages also see the batch mirrored left-right and their
+        # predictions are averaged (`train.make_forward`; twice the inference cost).
+        flip_test=False,
     )
     return c
 

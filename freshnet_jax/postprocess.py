@@ -4,7 +4,8 @@ Static shapes throughout: the pre_nms_topk highest-scoring valid locations are k
 (`candidates`; the refiner may replace their boxes and rescore them, `with_refined`), greedy
 NMS runs over them with `lax.fori_loop` using the exact oriented 3D IoU
 (`freshnet_jax.geometry.iou_3d`), and the max_detections best survivors are returned with a
-validity mask (`suppress`).
+validity mask (`suppress`). With post.flip_test the predictions of a batch and of its mirror
+image are averaged before decoding (`mean_outputs_with_mirrored`, `mean_refined_with_mirrored`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from freshnet_jax import geometry
+from freshnet_jax.data import MIRROR
 
 
 @jax.tree_util.register_dataclass
@@ -122,6 +124,51 @@ def with_refined(cand: Detections, refined, score_weight: float) -> Detections:
     )  # fmt: skip
     _, order = jax.lax.top_k(scores, scores.shape[-1])
     return jax.tree.map(lambda x: _take(x, order), out)
+
+
+def _mean(x, y, vector: bool = False):
+    """(x + y) / 2 with y mirrored back first when it is a camera-frame vector [..., 3]."""
+    return (x + (y * MIRROR if vector else y)) / 2
+
+
+def _mean_axis(x, y):
+    s = x + y * MIRROR
+    return s / jnp.sqrt(jnp.sum(s**2, -1, keepdims=True) + 1e-12)
+
+
+def mean_outputs_with_mirrored(a, b):
+    """The flip test's first stage: `a` the model.Outputs of a batch, `b` those of its mirror
+    image (`data.mirror_batch`; location q of one is the mirror image of location q of the
+    other), mirrored back and averaged: objectness logits, centre offsets and log sizes by
+    their mean, axes by their normalised sum; a's locations and validity. Exactly
+    mirror-equivariant: swapping the two inputs gives the mirror image."""
+    return dataclasses.replace(
+        a,
+        objectness=_mean(a.objectness, b.objectness),
+        center_offset=_mean(a.center_offset, b.center_offset, True),
+        log_size=_mean(a.log_size, b.log_size),
+        axis=_mean_axis(a.axis, b.axis),
+    )
+
+
+def mean_refined_with_mirrored(a, b):
+    """The flip test's refiner: `a` the model.Refined at proposals of a batch, `b` the refiner's
+    at the mirrored proposals of its mirror image, mirrored back and averaged as
+    `mean_outputs_with_mirrored` (centres, calyces, log sizes, quality and visibility logits by
+    their mean, axes by their normalised sum)."""
+    out = dataclasses.replace(
+        a,
+        centers=_mean(a.centers, b.centers, True),
+        log_size=_mean(a.log_size, b.log_size),
+        axis=_mean_axis(a.axis, b.axis),
+        quality=_mean(a.quality, b.quality),
+    )
+    if a.calyx is None:
+        return out
+    return dataclasses.replace(
+        out, calyx=_mean(a.calyx, b.calyx, True),
+        calyx_visible=_mean(a.calyx_visible, b.calyx_visible),
+    )  # fmt: skip
 
 
 def suppress(cand: Detections, config, iou_fn=None) -> Detections:

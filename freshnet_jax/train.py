@@ -167,12 +167,26 @@ def make_train_step(model, optimizer, schedule, loss_config, mesh: Mesh):
 def make_forward(model, config):
     """Jitted (stacked variables [M, ...], batch) -> `postprocess.Detections` [M, B, ...]: the
     first stage's candidates, their boxes refined and rescored where model.refine.enabled, then
-    NMS."""
+    NMS. With post.flip_test both stages also run on the mirrored batch and their outputs are
+    averaged with it (`postprocess.mean_outputs_with_mirrored`, `mean_refined_with_mirrored`):
+    twice the inference cost."""
+
+    flip = bool(config.post.flip_test)
 
     def member_candidates(v, batch):
-        cand = postprocess.candidates(model.apply(v, batch, train=False), config)
+        mirrored = data.mirror_batch(batch) if flip else None
+        outputs = model.apply(v, batch, train=False)
+        if flip:
+            outputs = postprocess.mean_outputs_with_mirrored(
+                outputs, model.apply(v, mirrored, train=False)
+            )
+        cand = postprocess.candidates(outputs, config)
         if config.model.refine.enabled:
             refined = refine(config, v["params"], batch, cand.centers)
+            if flip:
+                refined = postprocess.mean_refined_with_mirrored(
+                    refined, refine(config, v["params"], mirrored, cand.centers * data.MIRROR)
+                )
             cand = postprocess.with_refined(cand, refined, config.post.refine_score_weight)
         return cand
 

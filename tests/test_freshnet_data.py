@@ -1,5 +1,7 @@
 """Tests of freshnet_jax.data: back-projection, sampling, neighbourhoods, augmentation, batching."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -238,6 +240,29 @@ def test_augment_flip_reflects_x_and_principal_point():
     np.testing.assert_allclose(out["gt_axis"][:, 1:], sample["gt_axis"][:, 1:])
     assert out["K_image"][0, 2] == pytest.approx(80 - 41.0)
     np.testing.assert_array_equal(out["image"], sample["image"][:, ::-1])
+
+
+def test_mirror_batch_is_augments_flip():
+    """The flip test's mirror (jit-able, on a batch) and augment's flip are one convention."""
+    c = default_model_config()
+    c.augment.update(rotate_deg=0.0, flip_prob=1.0, scale_min=1.0, scale_max=1.0)
+    c.augment.update(jitter_m=0.0, brightness=0.0)
+    sample, _, _ = ellipsoid_sample()
+    rng = np.random.default_rng(1)
+    sample.update(
+        neighbors=(rng.integers(0, 93, (8, 4)).astype(np.int32),),
+        interp=(),
+        source_rgb=rng.integers(0, 255, (50, 70, 3), dtype=np.uint8),
+        source_depth=rng.uniform(1.0, 2.0, (50, 70)).astype(np.float32),
+        K_source=np.array([[60.0, 0.0, 36.0], [0.0, 58.0, 24.5], [0.0, 0.0, 1.0]], np.float32),
+    )
+    flipped = data.collate([data.augment(sample, np.random.default_rng(0), c)])
+    mirrored = jax.jit(data.mirror_batch)(data.collate([sample]))
+    for k in data.BATCH_FIELDS:
+        for a, b in zip(jax.tree.leaves(getattr(mirrored, k)), jax.tree.leaves(getattr(flipped, k)),
+                        strict=True):  # fmt: skip
+            np.testing.assert_allclose(np.asarray(a), b, atol=1e-6, err_msg=k)
+    assert float(jnp.abs(mirrored.points[..., 0] + sample["points"][:, 0]).max()) == 0.0
 
 
 def test_augment_jitter_and_brightness():

@@ -381,3 +381,33 @@ def test_two_processes_equal_one(smoke_run, sphere_dataset, compilation_cache, t
         assert steps == [json.loads(line)["step"] for line in f]  # written once, not twice
     written = json.load(open(out / "eval" / "test_metrics.json"))
     assert set(REQUIRED) <= set(written)
+
+
+def test_flip_test_detections_are_mirror_equivariant():
+    """With post.flip_test the forward averages a batch's predictions with its mirror image's:
+    the detections of the mirrored batch are then the mirror images of the batch's (both
+    stages; the plain forward of a random network is not equivariant)."""
+    from freshnet_jax.data import MIRROR, mirror_batch
+    from freshnet_jax.model import FreshNet
+    from tests.test_freshnet_model import init, make_batch, refine_config
+
+    c = refine_config()
+    c.post.update(score_threshold=0.0, candidate_cell_m=0.0)
+    batch = make_batch(c)
+    stacked = jax.tree.map(lambda x: x[None], init(FreshNet(c), batch))
+
+    def detections(flip):
+        c.post.flip_test = flip
+        forward = train.make_forward(FreshNet(c), c)
+        return [jax.device_get(forward(stacked, b)) for b in (batch, mirror_batch(batch))]
+
+    det, mirrored = detections(True)
+    assert det.valid.sum() > 4
+    np.testing.assert_array_equal(det.valid, mirrored.valid)
+    v = np.asarray(det.valid)
+    np.testing.assert_allclose(mirrored.scores[v], det.scores[v], rtol=1e-5)
+    np.testing.assert_allclose(mirrored.centers[v], det.centers[v] * MIRROR, atol=1e-6)
+    np.testing.assert_allclose(mirrored.axes[v], det.axes[v] * MIRROR, atol=1e-5)
+    np.testing.assert_allclose(mirrored.sizes[v], det.sizes[v], rtol=1e-5)
+    plain, plain_mirrored = detections(False)
+    assert not np.allclose(plain_mirrored.scores, plain.scores, rtol=1e-3)
