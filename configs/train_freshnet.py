@@ -57,6 +57,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             train_candidates=4,
         )  # fmt: skip
         c.post.update(score_threshold=0.0, pre_nms_topk=16, max_detections=8)  # detects at once
+        c.post.flip_test = False  # half the inference (tests/test_freshnet_train.py runs it)
         c.max_steps = 6
         c.optimizer.warmup_steps = 2
         c.log_every_steps = 1
