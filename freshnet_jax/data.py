@@ -377,7 +377,6 @@ def mirror_batch(batch: Batch) -> Batch:
     and the refiner's source RGB-D are mirrored and their intrinsics follow (`_mirrored_K`).
     Point order, and so `neighbors` and `interp`, is unchanged: location q of the mirrored
     batch is the mirror image of location q of the batch."""
-
     s = jnp.asarray(MIRROR)
     points = jnp.concatenate([batch.points[..., :3] * s, batch.points[..., 3:]], -1)
     out = dataclasses.replace(

@@ -142,7 +142,7 @@ def default_model_config() -> ml_collections.ConfigDict:
         refine_score_weight=0.75,
         # Test-time flip: both stages also see the batch mirrored left-right and their
         # predictions are averaged (`train.make_forward`; twice the inference cost; test
-        # neutral F1 +0.008 to +0.019 in four evaluations of two 8-tree / 24-tree models).
+        # neutral F1 +0.008 to +0.019 in six evaluations of three models, README).
         flip_test=True,
     )
     return c
