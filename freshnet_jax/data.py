@@ -335,9 +335,8 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
             src_rgb = _warp_image(src_rgb, Hs)
             src_depth = _warp_image(src_depth, Hs, cv2.INTER_NEAREST)
     if rng.uniform() < ac.flip_prob:
-        S = np.diag(MIRROR).astype(np.float64)
-        xyz, center, axis, calyx = xyz @ S, center @ S, axis @ S, calyx @ S
-        rot = np.einsum("ij,mjk->mik", S, rot) * np.array([1.0, 1.0, -1.0])
+        xyz, center, axis, calyx = (v * MIRROR for v in (xyz, center, axis, calyx))
+        rot = _mirrored_rotations(rot)
         image = image[:, ::-1].copy()
         K = _mirrored_K(K, image.shape[1])
         if source:
@@ -364,6 +363,13 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     return out
 
 
+def _mirrored_rotations(rot):
+    """Box rotations [..., 3, 3] (numpy or jax, box axes as columns) of the scene mirrored
+    x -> -x: S R is a reflection, so its third column is negated to stay right-handed with the
+    mirrored fruit axis first."""
+    return MIRROR[:, None] * rot * np.array([1.0, 1.0, -1.0], np.float32)
+
+
 def _mirrored_K(K, width: int):
     """Intrinsics [..., 3, 3] (numpy or jax) of the image mirrored left-right: pixel u ->
     width - u for the point x -> -x in the camera frame (fx stays, skew and cx change)."""
@@ -385,7 +391,7 @@ def mirror_batch(batch: Batch) -> Batch:
         image=batch.image[:, :, ::-1],
         K_image=_mirrored_K(batch.K_image, batch.image.shape[2]),
         gt_center=batch.gt_center * s,
-        gt_rotation=s[:, None] * batch.gt_rotation * jnp.array([1.0, 1.0, -1.0]),
+        gt_rotation=_mirrored_rotations(batch.gt_rotation),
         gt_axis=batch.gt_axis * s,
         gt_calyx=batch.gt_calyx * s,
     )

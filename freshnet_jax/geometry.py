@@ -42,6 +42,13 @@ def _normalize(v, xnp, eps=1e-12):
     return v / xnp.maximum(n, eps)
 
 
+def unit(v):
+    """v: [..., 3] (jax) -> v / sqrt(|v|^2 + 1e-12): smooth at zero (a zero vector stays zero
+    with a finite gradient), for the network's predicted directions; `_normalize` serves the
+    labels' exact geometry."""
+    return v / jnp.sqrt(jnp.sum(v**2, -1, keepdims=True) + 1e-12)
+
+
 def rotation_from_axis(axis, xnp=np):
     """Deterministic right-handed rotation whose first column is `axis`.
 

@@ -49,6 +49,7 @@ import numpy as np
 
 from freshnet_jax import postprocess
 from freshnet_jax.data import detection_level
+from freshnet_jax.geometry import unit
 
 
 def default_model_config() -> ml_collections.ConfigDict:
@@ -183,11 +184,6 @@ class Refined:
     quality: jax.Array
     calyx: jax.Array | None = None
     calyx_visible: jax.Array | None = None
-
-
-def _unit(v):
-    """v: [..., 3] -> v / |v| (a zero vector stays zero)."""
-    return v / jnp.sqrt(jnp.sum(v**2, -1, keepdims=True) + 1e-12)
 
 
 def _gather(x, idx):
@@ -351,7 +347,7 @@ class BoxHead(nn.Module):
             kernel_init=nn.initializers.zeros,
             bias_init=nn.initializers.constant(np.log(self.size_prior_m)),
         )(h)
-        axis = _unit(nn.Dense(3)(h))
+        axis = unit(nn.Dense(3)(h))
         return offset, log_size, axis
 
 
@@ -415,7 +411,7 @@ class PatchRefiner(nn.Module):
             x = Conv3x3(c, s, name=f"Conv_{i}")(x)
             x = nn.relu(nn.GroupNorm(num_groups=rc.groups)(x))
             maps.append(x)
-        ray = _unit(centers)
+        ray = unit(centers)
         h = jnp.concatenate([x.reshape(b, r, -1), ray], axis=-1)
         h = MLP((rc.hidden, rc.hidden))(h)
         offset, log_size, axis = BoxHead(rc.patch_m / 4, self.size_prior_m)(h)
@@ -436,9 +432,9 @@ class PatchRefiner(nn.Module):
         visible = nn.Dense(1, name="calyx_visible")(h)[..., 0]
         # The axis towards the found calyx where it shows (no gradient into the centre: the box
         # losses alone move it), the regressed one where it does not, blended by visibility.
-        to_calyx = _unit(calyx - jax.lax.stop_gradient(out.centers))
+        to_calyx = unit(calyx - jax.lax.stop_gradient(out.centers))
         p = jax.nn.sigmoid(visible)[..., None]
-        blend = _unit(p * to_calyx + (1.0 - p) * axis)
+        blend = unit(p * to_calyx + (1.0 - p) * axis)
         return dataclasses.replace(out, axis=blend, calyx=calyx, calyx_visible=visible)
 
 

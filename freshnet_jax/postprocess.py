@@ -132,8 +132,8 @@ def _mean(x, y, vector: bool = False):
 
 
 def _mean_axis(x, y):
-    s = x + y * MIRROR
-    return s / jnp.sqrt(jnp.sum(s**2, -1, keepdims=True) + 1e-12)
+    """The unit mean direction of x and y, y mirrored back first."""
+    return geometry.unit(x + y * MIRROR)
 
 
 def mean_outputs_with_mirrored(a, b):
