@@ -26,6 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
+from freshnet_jax import geometry
+
 BATCH_FIELDS = (
     "points",
     "point_valid",
@@ -297,10 +299,12 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     """Random augmentation of one sample dict, transforming points, image and labels together.
 
     In order: rotation by U(-rotate_deg, rotate_deg) about the camera z axis (points, boxes,
-    axes and calyces rotate; the image is warped by K R K^-1 so that projections stay
-    consistent); a horizontal flip with probability flip_prob (x -> -x, the image mirrored,
-    cx -> Wi - cx; a box rotation S R is a reflection, so its third column is negated to stay
-    right-handed with the reflected axis first); scaling about the camera centre by
+    axes and calyces rotate, box rotations taking the canonical roll of the rotated axes as the
+    labels do, the same boxes for their square cross-sections; the image is warped by K R K^-1
+    so that projections stay consistent); a horizontal flip with probability flip_prob (x -> -x,
+    the image mirrored, cx -> Wi - cx; a box rotation S R is a reflection, so its third column
+    is negated to stay right-handed with the reflected axis first, which is again the canonical
+    roll); scaling about the camera centre by
     U(scale_min, scale_max) (points, centres, calyces and sizes scale, the image is unchanged
     since projections are); Gaussian xyz jitter of jitter_m; brightness scaling
     U(1 - b, 1 + b) of point colours and image.
@@ -328,7 +332,7 @@ def augment(sample: dict, rng: np.random.Generator, config) -> dict:
     if ac.rotate_deg > 0:
         R = _rotation_z(np.radians(rng.uniform(-ac.rotate_deg, ac.rotate_deg)))
         xyz, center, axis, calyx = xyz @ R.T, center @ R.T, axis @ R.T, calyx @ R.T
-        rot = np.einsum("ij,mjk->mik", R, rot)
+        rot = geometry.rotation_from_axis(axis)  # the labels' roll (geometry.canonical_boxes)
         image = _warp_image(image, K @ R @ np.linalg.inv(K))
         if source:
             Hs = Ks @ R @ np.linalg.inv(Ks)

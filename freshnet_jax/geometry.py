@@ -3,7 +3,9 @@
 Conventions (DESIGN.md): a box is centre [3], size [3] (full extents along the box axes) and
 rotation [3, 3] whose columns are the box axes in the frame the box is expressed in; the first
 column is the fruit axis (unit vector from the fruit centre towards the calyx). Pitch p and yaw y
-of an axis v: v = (cos p cos y, cos p sin y, -sin p); roll is undefined and 0.
+of an axis v: v = (cos p cos y, cos p sin y, -sin p); roll is undefined and 0. A fruit box's
+roll about its axis is the canonical one of its frame (`canonical_boxes`), for labels and
+predictions alike.
 """
 
 from __future__ import annotations
@@ -102,6 +104,27 @@ def transform_boxes(boxes: Boxes, frame_from_world, xnp=np) -> Boxes:
         centers=boxes.centers @ rot.T + frame_from_world[:3, 3],
         sizes=boxes.sizes,
         rotations=xnp.einsum("ij,...jk->...ik", rot, boxes.rotations),
+    )
+
+
+def canonical_boxes(boxes: Boxes, xnp=np) -> Boxes:
+    """The fruit boxes with the canonical roll of the frame they are expressed in.
+
+    A fruit is a solid about its axis, so its box's roll about the axis is a free choice, but
+    an oriented-box IoU counts it: a box of square cross-section against itself turned 45
+    degrees about its axis has an IoU of 0.71. Labels therefore take the roll the network's
+    boxes take (`rotation_from_axis` of the axis in the same frame), so that an exact
+    prediction has IoU 1 with its label. The cross-section is made square (both side sizes the
+    larger of the two), which leaves a box that holds the fruit's widest circle at any roll.
+
+    boxes: centers [..., 3], sizes [..., 3], rotations [..., 3, 3] -> the same fruits' Boxes.
+    """
+    sizes = xnp.asarray(boxes.sizes)
+    side = xnp.maximum(sizes[..., 1], sizes[..., 2])
+    return Boxes(
+        centers=boxes.centers,
+        sizes=xnp.stack([sizes[..., 0], side, side], axis=-1),
+        rotations=rotation_from_axis(boxes.axes, xnp=xnp),
     )
 
 

@@ -460,10 +460,12 @@ def fruit_box(points: np.ndarray, calyx) -> tuple[np.ndarray, np.ndarray, np.nda
 
     centre: the spheroid fit about the calyx axis (`fit_spheroid`); axis = normalize(calyx -
     centre); rotation = freshnet_jax.geometry.rotation_from_axis(axis) (first column the axis);
-    size: 2 max |coordinate| of the points along each rotation column, i.e. the box symmetric
-    about the centre that holds every point (a one-sided cloud still gives the whole fruit's
-    extents). On the synthetic orchard's truth meshes, the centre is within ~2 mm of the truth
-    (3-9 mm when only the calyx or stem half is seen), the axis within ~1.5 degrees (< 5).
+    size: 2 max |coordinate| of the points along the axis, and twice their largest distance
+    from the axis for both side sizes, i.e. the box symmetric about the centre that holds every
+    point at any roll about the axis (a one-sided cloud still gives the whole fruit's extents;
+    see `freshnet_jax.geometry.canonical_boxes`). On the synthetic orchard's truth meshes, the
+    centre is within ~2 mm of the truth (3-9 mm when only the calyx or stem half is seen), the
+    axis within ~1.5 degrees (< 5).
 
     Returns (center [3], size [3], rotation [3, 3], axis [3]), float64.
     """
@@ -478,5 +480,8 @@ def fruit_box(points: np.ndarray, calyx) -> tuple[np.ndarray, np.ndarray, np.nda
         raise ValueError("the calyx coincides with the fitted fruit centre: no axis")
     axis = d / np.linalg.norm(d)
     rotation = geometry.rotation_from_axis(axis)
-    size = 2 * np.abs((p - center) @ rotation).max(0)
+    q = p - center
+    along = q @ axis
+    radial = np.linalg.norm(q - along[:, None] * axis, axis=1)
+    size = 2 * np.array([np.abs(along).max(), radial.max(), radial.max()])
     return center, size, rotation, axis

@@ -17,7 +17,9 @@ then projects all fruits into one camera:
     box of the 'ours' Gaussian silhouette, which the Gaussians' extent and the renderer's
     0.3 px^2 dilation widen by about a pixel each side.
   - center, size, rotation, axis: the world box expressed in the camera frame
-    (`freshnet_jax.geometry.transform_boxes`); pitch and yaw of the camera-frame axis.
+    (`freshnet_jax.geometry.transform_boxes`) with that frame's canonical roll about the axis
+    (`geometry.canonical_boxes`, the roll the network's boxes take); pitch and yaw of the
+    camera-frame axis.
   - calyx_uv: the projected calyx point; calyx_visible: that pixel is inside the image, the
     calyx is in front of the camera and not more than the occlusion tolerance behind the full
     splat's depth there (other objects or the fruit's own near side hide it otherwise).
@@ -232,7 +234,7 @@ def image_labels(fruits: Fruits, camera: Camera, scene: occlusion.SceneDepth, co
     idx = cand[keep]
     if not len(idx):
         return Labels.empty()
-    boxes = geometry.transform_boxes(fruits.boxes.take(idx), pose)
+    boxes = geometry.canonical_boxes(geometry.transform_boxes(fruits.boxes.take(idx), pose))
     axis = boxes.axes
     pitch, yaw = geometry.pitch_yaw_from_axis(axis)
     calyx_uv, calyx_visible = calyx_pixels(fruits.calyx[idx], pose, K, camera, scene.depth, config)

@@ -194,7 +194,8 @@ class FruitMeshes:
 
     body_vertices: [M, Vb, 3]; body_faces: [Fb, 3] (same topology for all); body_normals:
     [M, Vb, 3]; calyx: [M, 3] calyx pole (a body vertex); stem_pole: [M, 3];
-    size: [M, 3] full box extents along local x, y, z; sepal_vertices: [M, Vs, 3];
+    size: [M, 3] full box extents along local x and, for y and z, twice the largest distance
+    from the x axis (the box holds the fruit at any roll); sepal_vertices: [M, Vs, 3];
     sepal_faces: [Fs, 3]; sepal_hub: [Vs] bool, the calyx eye vertices.
     """
 
@@ -270,14 +271,10 @@ def fruit_meshes(shape: FruitShape, rings: int, sectors: int, rng) -> FruitMeshe
     scale = (2 * shape.radius / measured)[:, None, None]
     verts, sep = verts * scale, sep * scale
     both = np.concatenate([verts, sep], axis=1)
-    size = np.stack(
-        [
-            both[..., 0].max(1) - both[..., 0].min(1),
-            2 * np.abs(both[..., 1]).max(1),
-            2 * np.abs(both[..., 2]).max(1),
-        ],
-        -1,
-    )
+    # The box holds the fruit at any roll about its axis (geometry.canonical_boxes): both side
+    # sizes are twice the largest distance from the axis.
+    side = 2 * np.hypot(both[..., 1], both[..., 2]).max(1)
+    size = np.stack([both[..., 0].max(1) - both[..., 0].min(1), side, side], -1)
     nv = verts.shape[1]
     all_faces = (faces[None] + (np.arange(m) * nv)[:, None, None]).reshape(-1, 3)
     normals = vertex_normals(verts.reshape(-1, 3), all_faces).reshape(m, nv, 3)

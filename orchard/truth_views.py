@@ -7,7 +7,7 @@ other trees are transparent, as outside a tree's own splat; black, no depth wher
 nothing) and its labels come from the world's truth, not from 3D annotations and a splat:
 
   box        the fruit's true box (centre, size, rotation whose first column is its axis),
-             in the camera frame;
+             in the camera frame with its canonical roll (`geometry.canonical_boxes`);
   occlusion  1 - visible / pixels of the fruit alone (`synthetic_capture.fruit_visibility`),
              occluders being its own tree's leaves, wood and fruit;
   bbox2d     the box of the fruit-alone pixels (the whole fruit, occluded parts included);
@@ -59,9 +59,8 @@ def truth_labels(renderer: sr.Renderer, render: sr.Render, camera, slots, config
     idx = np.asarray([s for s, _ in seen], np.int64)
     fr = renderer.world.fruits
     pose = np.asarray(camera.cam_from_world, np.float64)
-    boxes = geometry.transform_boxes(
-        geometry.Boxes(fr.center[idx], fr.size[idx], fr.rotation[idx]), pose
-    )
+    world = geometry.Boxes(fr.center[idx], fr.size[idx], fr.rotation[idx])
+    boxes = geometry.canonical_boxes(geometry.transform_boxes(world, pose))
     pitch, yaw = geometry.pitch_yaw_from_axis(boxes.axes)
     depth = np.where(render.depth > 0, render.depth, np.inf)  # 0: the ray hits nothing
     calyx_uv, calyx_visible = labels.calyx_pixels(

@@ -179,6 +179,25 @@ def test_fruit_box_on_analytic_spheroids(one_sided):
         ann.fruit_box(pts[:3], calyx)
 
 
+def test_fruit_box_holds_its_points_at_any_roll():
+    """A cloud wider one way across the axis (semi-axes 4 and 2.5 cm): its box holds every
+    point whatever the roll about the axis (labels take their camera's roll), which extents
+    along two fixed side directions would not (the wide point at 45 degrees: 2.8 > 2.5 cm)."""
+    from freshnet_jax import geometry
+
+    rng = np.random.default_rng(2)
+    center, axis = np.array([0.1, 0.2, 1.0]), np.array([0.0, 0.0, 1.0])
+    rot = geometry.rotation_from_axis(axis)
+    d = rng.normal(size=(2000, 3))
+    local = d / np.linalg.norm(d, axis=1, keepdims=True) * [0.03, 0.04, 0.025]
+    pts = center + local @ rot.T
+    c, size, r, _ = ann.fruit_box(pts, center + 0.03 * axis)
+    assert size[1] == size[2]
+    for phi in np.linspace(0.0, np.pi, 9):
+        turn = np.array([[1, 0, 0], [0, np.cos(phi), -np.sin(phi)], [0, np.sin(phi), np.cos(phi)]])
+        assert np.all(np.abs((pts - c) @ (r @ turn)) <= size / 2 + 1e-9)
+
+
 def test_fruit_box_against_the_synthetic_truth():
     """Truth meshes of the smoke orchard, sampled fully and one-sided (from the side and from a
     random direction): centre within a few mm of the truth, axis within a few degrees."""

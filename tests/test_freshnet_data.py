@@ -160,6 +160,8 @@ def test_augment_keeps_points_in_boxes_axes_at_calyces_and_image_consistent(flip
         np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-5)
         assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-5)
         np.testing.assert_allclose(R[:, 0], out["gt_axis"][m], atol=1e-6)
+        # The labels' canonical roll of the axis they now have (as the network's boxes).
+        np.testing.assert_allclose(R, rotation_from_axis(out["gt_axis"][m]), atol=1e-5)
         local = (xyz[fruit == m] - out["gt_center"][m]) @ R
         assert np.all(np.abs(local) <= out["gt_size"][m] / 2 + 1e-5)
         np.testing.assert_allclose(out["gt_calyx"][m], xyz[calyx[m]], atol=1e-6)

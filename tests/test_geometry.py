@@ -212,3 +212,41 @@ def test_sizes_change_iou():
     assert ious[1] == pytest.approx(
         0.07 * 0.08 * 0.08 / (0.08**3 + 0.08 * 0.08 * 0.1 - 0.07 * 0.08 * 0.08), rel=1e-4
     )
+
+
+def test_canonical_boxes_give_an_exact_prediction_iou_one():
+    """Fruit boxes turned by a roll about their axes, then expressed in a camera: canonical,
+    each is the box the network makes from the same centre, sizes and axis (IoU 1). As written,
+    the roll counts: the camera turns about its z axis, which the canonical roll follows, so
+    the box rolled by 45 degrees keeps that roll, and a square cross-section against itself
+    turned 45 degrees has the IoU of a unit square and its rotated copy."""
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=(6, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    roll = rng.uniform(0, np.pi / 2, 6)
+    roll[0] = np.pi / 4
+    c, s = np.cos(roll), np.sin(roll)
+    about_x = np.zeros((6, 3, 3))
+    about_x[:, 0, 0], about_x[:, 1, 1], about_x[:, 2, 2] = 1, c, c
+    about_x[:, 1, 2], about_x[:, 2, 1] = -s, s
+    sizes = np.tile([0.07, 0.08, 0.08], (6, 1))
+    rolled = geometry.rotation_from_axis(axis) @ about_x
+    world = geometry.Boxes(rng.normal(size=(6, 3)), sizes, rolled)
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rot_z(0.7), [0.2, 0.1, 3.0]
+    moved = geometry.transform_boxes(world, pose)
+    labels = geometry.canonical_boxes(moved)
+    np.testing.assert_allclose(labels.axes, moved.axes, atol=1e-12)
+    np.testing.assert_allclose(labels.sizes, sizes)
+    np.testing.assert_allclose(labels.centers, moved.centers)
+    pred = (labels.centers, sizes, geometry.rotation_from_axis(labels.axes))
+    exact = geometry.paired_iou_3d(*pred, labels.centers, labels.sizes, labels.rotations)
+    np.testing.assert_allclose(exact, 1.0, atol=1e-5)
+    as_written = geometry.paired_iou_3d(*pred, moved.centers, moved.sizes, moved.rotations)
+    assert float(as_written[0]) == pytest.approx(OCTAGON / (2 - OCTAGON), rel=1e-4)
+    assert np.all(np.asarray(as_written[1:]) < 1 - 1e-3)
+    again = geometry.canonical_boxes(labels)
+    np.testing.assert_allclose(again.rotations, labels.rotations, atol=1e-12)
+    # The cross-section is made square, the larger side size for both.
+    lopsided = geometry.Boxes(moved.centers, np.tile([0.07, 0.08, 0.079], (6, 1)), moved.rotations)
+    np.testing.assert_allclose(geometry.canonical_boxes(lopsided).sizes, sizes)

@@ -60,9 +60,12 @@ def test_known_box_and_calyx_project_to_hand_computed_pixels():
     lab = labels.image_labels(_fruits(), CAM, scene, _paper())
     assert lab.fruit_id.tolist() == [7] and lab.tree.tolist() == [2]
     np.testing.assert_allclose(lab.center[0], [0.1, 0.05, 1.0], atol=1e-12)
-    np.testing.assert_allclose(lab.size[0], SIZE)
+    np.testing.assert_allclose(lab.size[0], [0.07, 0.08, 0.08])  # the cross-section squared
     np.testing.assert_allclose(lab.axis[0], [0.0, 0.6, -0.8], atol=1e-12)
-    np.testing.assert_allclose(lab.rotation[0], R @ geometry.rotation_from_axis(AXIS_W))
+    # The camera frame's canonical roll (geometry.rotation_from_axis there): the second column
+    # is the axis's complement towards camera z, (0, 0.48, 0.36) / 0.6; the third their cross.
+    want = np.asarray([[0.0, 0.6, -0.8], [0.0, 0.8, 0.6], [1.0, 0.0, 0.0]]).T
+    np.testing.assert_allclose(lab.rotation[0], want, atol=1e-12)
     assert lab.pitch[0] == pytest.approx(np.arcsin(0.8))
     assert lab.yaw[0] == pytest.approx(np.pi / 2)
     # Calyx: camera (0.1, 0.074, 0.968).

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from configs import build_dataset
+from freshnet_jax.geometry import rotation_from_axis
 from orchard import occlusion, truth_views, views
 from orchard.dataset import read_dataset
 from tests import hole_scene as scenes
@@ -33,7 +34,8 @@ def test_truth_labels_of_the_sphere_behind_the_hole(hole_scene):
     np.testing.assert_allclose(lab.center[0], [0, 0, SPHERE_Z])
     np.testing.assert_allclose(lab.size[0], [2 * RADIUS] * 3)
     np.testing.assert_allclose(lab.axis[0], [0, 0, -1])
-    np.testing.assert_allclose(lab.rotation[0][:, 0], lab.axis[0])
+    # Axis (0, 0, -1) is at the pole of the canonical roll's helper z, so y serves.
+    np.testing.assert_allclose(lab.rotation[0], [[0, 0, 1], [0, 1, 0], [-1, 0, 0]], atol=1e-12)
     np.testing.assert_allclose(lab.calyx_uv[0], [W / 2, H / 2])
     assert lab.calyx_visible[0]  # through the hole
     assert lab.pitch[0] == pytest.approx(np.pi / 2)  # v = (.., .., -sin p) = (0, 0, -1)
@@ -71,5 +73,9 @@ def test_truth_views_of_the_smoke_orchard(smoke_orchard, tmp_path):
                 lab.center[i], pose[:3, :3] @ t["center"] + pose[:3, 3], atol=1e-9
             )
             np.testing.assert_allclose(lab.axis[i], pose[:3, :3] @ t["axis"], atol=1e-9)
+            # The camera frame's roll (the network's boxes' roll), not the world's.
+            canonical = rotation_from_axis(lab.axis[i])
+            np.testing.assert_allclose(lab.rotation[i], canonical, atol=1e-6)
+            np.testing.assert_allclose(lab.size[i], t["size"], atol=1e-6)
         n_labels += len(lab)
     assert n_labels == summary["labels"] > 0
