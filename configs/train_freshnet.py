@@ -38,9 +38,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         dict(name="adamw", learning_rate=2e-3, warmup_steps=500, final_lr_fraction=0.01,
              b1=0.9, b2=0.999, weight_decay=1e-4, clip_norm=10.0)
     )  # fmt: skip
-    # 2e-3 against 1e-3, 2,500 steps, seed 2 (README, "More data, and the test-time flip"): test
-    # neutral F1 0.847 against 0.805 on the 8-tree exact views (flip test on), 0.852 against
-    # 0.808 on 24 trees (off).
+    # 2e-3 against 1e-3, 2,500 steps, seed 2 (README, "The boxes' roll" and "More data, and the
+    # test-time flip"): test neutral F1 0.847 against 0.805 on the 8-tree exact views (flip test
+    # on), 0.852 against 0.808 on 24 trees (off).
     c.log_every_steps = 50
     c.eval_every_steps = 1000
     c.checkpoint_every_steps = 1000
