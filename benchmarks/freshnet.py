@@ -12,7 +12,8 @@ neutral F1), the issue's targets:
   angle error <= 15 deg on the fruits whose calyx pixel is visible;
 
 and the axis line error (the angle between predicted and true axes with the calyx's side
-ignored, what the symmetric axis loss `loss.axis_loss='abs_cos'` can learn), then the
+ignored, what the symmetric axis loss `loss.axis_loss='abs_cos'` can learn), the recall by
+truncation (the fraction of the fruit outside the image, `Labels.truncation`), then the
 training throughput (samples per second, data loading included, compile and evaluations
 excluded) and, from the validation curve in WORKDIR/metrics.jsonl, the first
 step and wall time at which each target (and all of them) held. Without --dataset it says how
@@ -83,6 +84,17 @@ def time_to_targets(metrics_file: str, prefix: str) -> dict[str, tuple[int, floa
     return first
 
 
+def truncation_recall(per_truncation: dict) -> str:
+    """'[0, 0.1) 0.99 (n=512), ...': `metrics.evaluate`'s per_truncation as one line."""
+    e = per_truncation["edges"]
+    cells = []
+    pairs = zip(per_truncation["recall"], per_truncation["num_labels"], strict=True)
+    for i, (r, n) in enumerate(pairs):
+        close = "]" if i == len(e) - 2 else ")"
+        cells.append(f"[{e[i]:g}, {e[i + 1]:g}{close} {float(r):.2f} (n={int(n)})")
+    return ", ".join(cells)
+
+
 def parse_sets(items):
     out = {}
     for item in items:
@@ -123,12 +135,14 @@ def main():
     for k, m in enumerate(result["members"]):
         print(
             f"\nmember {k}: train limit {m['train_occlusion_limit']}, seed {m['seed']}, "
-            f"test limit {m['test_occlusion_limit']}, best step {m['best_step']} (test split)"
+            f"test limit {m['test_occlusion_limit']} (truncation {m['test_truncation_limit']}), "
+            f"best step {m['best_step']} (test split)"
         )
         for name, (value, goal, ok) in targets(m).items():
             print(f"  {name:26s} {value:8.3f}  target {goal:34s} {'MET' if ok else 'missed'}")
         line = float(m.get("axis_line_error_deg", float("nan")))
         print(f"  {'axis line error deg':26s} {line:8.3f}  (the calyx's side ignored; no target)")
+        print(f"  recall by truncation       {truncation_recall(m['per_truncation'])}")
         prefix = f"eval/member_{k}/" if multi else "eval/"
         reached = time_to_targets(os.path.join(workdir, "metrics.jsonl"), prefix)
         for name, hit in reached.items():

@@ -1,15 +1,18 @@
-"""Where a trained FreshNet misses fruits: recall by occlusion and by detection locations.
+"""Where a trained FreshNet misses fruits: recall by occlusion, detection locations, truncation.
 
     python -m benchmarks.freshnet_recall --workdir=DIR --dataset=PATH [--split=test] \
-        [--member=0] [--variant=default] [--set key=value ...]
+        [--member=0] [--truncation-limits=1,0.5] [--variant=default] [--set key=value ...]
 
 For every label of the split inside the test occlusion limit: its best 3D IoU with the member's
-detections (its best checkpoint, at the score threshold in its eval/test_metrics.json), and how
+detections (its best checkpoint, at the score threshold in its eval/test_metrics.json), how
 many of the first stage's detection locations (the first `num_locations` points of the
 loader's cloud: model.sa_centers[0], or all of them at detection level 0) lie inside its box
-grown by --margin-m on every side. Prints recall at IoU 0.5 per occlusion bin, split by that
-count. The workdir keeps no config: --variant and --set must repeat the training run's (those
-of `benchmarks.freshnet`).
+grown by --margin-m on every side, and its truncation (the fraction of the fruit outside the
+image, `Labels.truncation`). Prints recall at IoU 0.5 per occlusion bin, split by that count
+and by truncation, then the detection metrics (neutral F1, precision, recall) with the labels
+over each truncation limit left out of the ground truth (1: the paper's definition). The
+workdir keeps no config: --variant and --set must repeat the training run's (those of
+`benchmarks.freshnet`).
 """
 
 from __future__ import annotations
@@ -28,7 +31,9 @@ from freshnet_jax.train_state import restore_best_variables
 from gsplat_jax import pointcloud
 from orchard.dataset import read_dataset
 
-COUNT_GROUPS = ((0, 0), (1, 1), (2, 3), (4, None))  # inclusive ranges of locations in a box
+# Table columns: (heading, lo, hi), the labels with lo <= value < hi.
+COUNT_GROUPS = (("0 locations", 0, 1), ("1", 1, 2), ("2-3", 2, 4), ("4 or more", 4, np.inf))
+TRUNCATION_GROUPS = (("cut <10%", 0.0, 0.1), ("10-50%", 0.1, 0.5), ("50% or more", 0.5, np.inf))
 
 
 def locations_in_boxes(points, valid, num_locations: int, centers, sizes, rotations, margin: float):
@@ -51,11 +56,12 @@ def num_locations(config) -> int:
     return ([config.data.num_points] + list(config.model.sa_centers))[data.detection_level(config)]
 
 
-def label_rows(config, dataset, split: str, variables, threshold: float, margin: float):
-    """[L, 3] rows (occlusion, locations in the box, best IoU at `threshold`) of the split's
-    labels inside config.test_occlusion_limit. The clouds are the ones the detections came
-    from: the loader's batches, in split order (its cache holds them from the prediction)."""
-    images = train.predict(variables, config, dataset, split)
+def label_rows(config, dataset, split: str, images, ious, threshold: float, margin: float):
+    """[L, 4] rows (occlusion, locations in the box, best IoU at `threshold`, truncation) of the
+    split's labels inside config.test_occlusion_limit. images: `train.predict`'s (predictions,
+    labels) per sample of the split, ious: their `metrics.pairwise_ious`. The clouds are the
+    ones the detections came from: the loader's batches, in split order (its cache holds them
+    from the prediction)."""
     clouds = (
         (b.points[i, :, :3], b.point_valid[i])
         for b in data.batches(dataset, split, config, seed=config.seed, augment=False,
@@ -63,9 +69,7 @@ def label_rows(config, dataset, split: str, variables, threshold: float, margin:
         for i in range(b.points.shape[0])
     )  # fmt: skip
     rows = []
-    for (points, valid), (pred, lab), iou in zip(
-        clouds, images, metrics.pairwise_ious(images), strict=True
-    ):
+    for (points, valid), (pred, lab), iou in zip(clouds, images, ious, strict=True):
         occ = np.asarray(lab.occlusion)
         inside = occ <= config.test_occlusion_limit
         if not inside.any():
@@ -76,23 +80,25 @@ def label_rows(config, dataset, split: str, variables, threshold: float, margin:
             points, valid, num_locations(config),
             np.asarray(lab.center), np.asarray(lab.size), np.asarray(lab.rotation), margin,
         )  # fmt: skip
-        rows += list(zip(occ[inside], counts[inside], best[inside], strict=True))
-    return np.asarray(rows, np.float64).reshape(-1, 3)
+        cut = np.asarray(lab.truncation)
+        rows += list(zip(occ[inside], counts[inside], best[inside], cut[inside], strict=True))
+    return np.asarray(rows, np.float64).reshape(-1, 4)
 
 
-def recall_table(rows, limit: float) -> list[str]:
-    """Lines of recall at IoU 0.5 per occlusion bin and location count (n in brackets)."""
+def recall_table(rows, limit: float, column: int = 1, groups=COUNT_GROUPS) -> list[str]:
+    """Lines of recall at IoU 0.5 per occlusion bin, split by rows[:, column] into `groups`
+    (n in brackets): column 1 with COUNT_GROUPS, 3 with TRUNCATION_GROUPS."""
     edges = [0.0, 0.2, 0.5, 0.7, limit]
-    head = ["0 locations", "1", "2-3", "4 or more"]
     lines = [
-        f"{'occlusion':12s} {'labels':>6s} {'recall':>6s}  " + "  ".join(f"{h:>12s}" for h in head)
+        f"{'occlusion':12s} {'labels':>6s} {'recall':>6s}  "
+        + "  ".join(f"{h:>12s}" for h, _, _ in groups)
     ]
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         upper = rows[:, 0] <= hi if hi == limit else rows[:, 0] < hi
         m = (rows[:, 0] >= lo) & upper
         cells = []
-        for a, b in COUNT_GROUPS:
-            q = m & (rows[:, 1] >= a) & (rows[:, 1] <= (np.inf if b is None else b))
+        for _, a, b in groups:
+            q = m & (rows[:, column] >= a) & (rows[:, column] < b)
             rec = np.mean(rows[q, 2] > 0.5) if q.any() else float("nan")
             cells.append(f"{rec:.2f} ({int(q.sum())})".rjust(12))
         rec = np.mean(rows[m, 2] > 0.5) if m.any() else float("nan")
@@ -110,6 +116,7 @@ def main():
     parser.add_argument("--split", default="test")
     parser.add_argument("--member", type=int, default=0)
     parser.add_argument("--margin-m", type=float, default=0.005)
+    parser.add_argument("--truncation-limits", default="1,0.5", help="comma-separated")
     parser.add_argument("--variant", default="default", choices=("default", "smoke", "paper"))
     parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
     args = parser.parse_args()
@@ -127,12 +134,23 @@ def main():
     with open(path) as f:
         threshold = float(json.load(f)["score_threshold"])
     dataset = read_dataset(args.dataset)
-    rows = label_rows(config, dataset, args.split, members[args.member], threshold, args.margin_m)
+    images = train.predict(members[args.member], config, dataset, args.split)
+    ious = metrics.pairwise_ious(images)
+    rows = label_rows(config, dataset, args.split, images, ious, threshold, args.margin_m)
     limit, n = config.test_occlusion_limit, num_locations(config)
     print(f"{args.workdir} member {args.member}, {args.split} split, score threshold "
           f"{threshold:.3f}, labels up to {limit:.0%} occlusion, {n} locations, box margin "
           f"{args.margin_m * 1000:.0f} mm")  # fmt: skip
     print("\n".join(recall_table(rows, limit)))
+    print("\nby the fraction of the fruit outside the image:")
+    print("\n".join(recall_table(rows, limit, 3, TRUNCATION_GROUPS)))
+    for t in (float(x) for x in args.truncation_limits.split(",")):
+        records = metrics.image_records(images, limit, ious=ious, truncation_limit=t)
+        m = metrics.evaluate_records(records, threshold)
+        print(
+            f"truncation limit {t:g}: neutral F1 {m['neutral_f1']:.3f}, precision "
+            f"{m['precision']:.3f}, recall {m['recall']:.3f}, {m['num_labels']} labels"
+        )
 
 
 if __name__ == "__main__":

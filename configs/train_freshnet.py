@@ -32,6 +32,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.seed = 0  # data order; also the default member seed
     c.train_occlusion_limit = 0.95
     c.test_occlusion_limit = 0.85
+    # Labels with more of the fruit outside the image than this are left out of the test (and
+    # validation) ground truth like those over the occlusion limit; 1.0 (none) is the paper's.
+    c.test_truncation_limit = 1.0
     c.eval_split = "val"  # the split that picks each member's best checkpoint
     c.max_steps = 20_000
     c.optimizer = ml_collections.ConfigDict(

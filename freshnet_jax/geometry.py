@@ -128,6 +128,48 @@ def canonical_boxes(boxes: Boxes, xnp=np) -> Boxes:
     )
 
 
+def _disk_samples(n: int = 4096) -> np.ndarray:
+    """[n, 2] points spread evenly over the unit disk (a sunflower pattern, equal area each)."""
+    k = np.arange(n) + 0.5
+    r, phi = np.sqrt(k / n), k * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi)], axis=-1)
+
+
+def box_truncation(centers, sizes, rotations, K, width: int, height: int) -> np.ndarray:
+    """Fraction of each fruit's image lying outside the image: the silhouette of the ellipsoid
+    inscribed in its box (semi-axes size / 2 along the box axes) under the pinhole K.
+
+    The silhouette of an ellipsoid is an ellipse: with M = R diag(size / 2)^2 R^T - c c^T the
+    dual image conic is C* = K M K^T, and normalised to C*[2, 2] = -1 it reads
+    [[E - m m^T, -m], [-m^T, -1]] with m the ellipse's centre and E its shape ((x - m)^T E^-1
+    (x - m) <= 1). The fraction is counted on 4,096 points of equal area inside the ellipse
+    (within ~0.2%), the image being [0, width] x [0, height] (pixel centres at +0.5).
+
+    centers [L, 3], sizes [L, 3], rotations [L, 3, 3] (camera frame, metres); K [3, 3] ->
+    truncation [L] in [0, 1]; 1 for an ellipsoid reaching behind the camera's plane (z <= 0).
+    """
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    half = 0.5 * np.asarray(sizes, np.float64).reshape(-1, 3)
+    rot = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
+    K = np.asarray(K, np.float64)
+    m3 = np.einsum("lij,lj,lkj->lik", rot, half**2, rot) - c[:, :, None] * c[:, None, :]
+    dual = np.einsum("ij,ljk,mk->lim", K, m3, K)
+    scale = -dual[:, 2, 2]
+    in_front = (scale > 0) & (c[:, 2] > 0)
+    n = dual / np.where(in_front, scale, 1.0)[:, None, None]
+    m = -n[:, :2, 2]
+    shape = n[:, :2, :2] + m[:, :, None] * m[:, None, :]
+    out = np.ones(len(c))
+    ok = in_front & (np.linalg.eigvalsh(shape)[:, 0] > 0) if len(c) else in_front
+    if ok.any():
+        chol = np.linalg.cholesky(shape[ok])
+        pts = m[ok][:, None, :] + np.einsum("lij,nj->lni", chol, _disk_samples())
+        inside = (pts[..., 0] >= 0) & (pts[..., 0] <= width) & (pts[..., 1] >= 0)
+        inside &= pts[..., 1] <= height
+        out[ok] = 1.0 - inside.mean(axis=-1)
+    return out
+
+
 def box_corners(centers, sizes, rotations, xnp=np):
     """The 8 corners of oriented boxes: centers [..., 3], sizes [..., 3], rotations [..., 3, 3]
     -> [..., 8, 3]. Corner c has local coordinates (+-size/2) with the sign of axis k set by

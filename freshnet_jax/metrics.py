@@ -6,7 +6,10 @@ label of highest 3D IoU above the threshold (0.5, strictly above, as in the pape
 are made per image: against the labels inside the occlusion limit (occlusion <= limit; the
 others are removed from the ground truth), which gives the paper's F1, recall and pose errors,
 and against all labels, which gives the neutral precision (a detection of a fruit over the
-limit is not a false positive) and the occlusion bins.
+limit is not a false positive) and the occlusion bins. A truncation limit (1 by default, the
+paper's definition) can also keep the fruits mostly outside the image out of the inside labels
+(`Labels.truncation`; KITTI's difficulty levels do the same): the occlusion rate counts pixels
+inside the image only, so such a fruit reads unoccluded.
 
 `image_records` reduces each image to an `ImageRecord` once (the IoU is the expensive part);
 `evaluate_records` computes every metric from records, so bootstrap resampling of images
@@ -28,6 +31,8 @@ DEFAULT_SCORE_THRESHOLD = 0.5
 # Fruits with an occlusion rate of less than 30% were contained in a single bin." The last bin
 # is closed: [0.9, 1.0].
 OCCLUSION_BIN_EDGES = (0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+# Recall of the inside labels by the fraction of the fruit outside the image (last bin closed).
+TRUNCATION_BIN_EDGES = (0.0, 0.1, 0.3, 0.5, 1.0)
 _IOU_CHUNK = 1024  # box pairs per call of the IoU kernel (one compilation for any dataset)
 
 
@@ -91,6 +96,7 @@ class ImageRecord:
       tp_any: [D] bool, matched in the matching against all labels (neutral precision).
       inside_match_score: [Li] per label inside the limit, the score of its prediction (-inf
         where unmatched), so recall at a threshold t is mean(inside_match_score >= t).
+      inside_truncation: [Li] those labels' truncation (NaN where unknown).
       pair_score, pair_pred_center, pair_label_center, pair_pred_axis, pair_label_axis,
       pair_label_pitch, pair_label_yaw, pair_calyx_visible: [T, ...] the T matches to labels
         inside the limit (pose errors).
@@ -102,6 +108,7 @@ class ImageRecord:
     tp: np.ndarray
     tp_any: np.ndarray
     inside_match_score: np.ndarray
+    inside_truncation: np.ndarray
     pair_score: np.ndarray
     pair_pred_center: np.ndarray
     pair_label_center: np.ndarray
@@ -187,12 +194,15 @@ def image_record(
     occlusion_limit: float,
     iou_threshold: float = 0.5,
     iou: np.ndarray | None = None,
+    truncation_limit: float = 1.0,
 ) -> ImageRecord:
-    """One image's `ImageRecord` at an occlusion limit (labels with occlusion <= limit are
-    inside). iou: [D, L] against all labels, precomputed or None."""
+    """One image's `ImageRecord` at an occlusion limit (labels with occlusion <= limit and
+    truncation <= truncation_limit, or unknown, are inside). iou: [D, L] against all labels,
+    precomputed or None."""
     if iou is None:
         iou = pairwise_ious([(pred, labels)])[0]
-    inside = np.asarray(labels.occlusion) <= occlusion_limit
+    truncation = np.asarray(labels.truncation, np.float64)
+    inside = (np.asarray(labels.occlusion) <= occlusion_limit) & ~(truncation > truncation_limit)
     ins = np.nonzero(inside)[0]
     match_in = match_image(pred, labels.select(ins), iou_threshold, iou[:, ins])
     match_all = match_image(pred, labels, iou_threshold, iou)
@@ -211,6 +221,7 @@ def image_record(
         tp=match_in.label_of_prediction >= 0,
         tp_any=match_all.label_of_prediction >= 0,
         inside_match_score=_match_scores(match_in, pred.scores),
+        inside_truncation=truncation[ins],
         pair_score=pred.scores[p_idx],
         pair_pred_center=pred.centers[p_idx],
         pair_label_center=center[l_idx],
@@ -231,12 +242,13 @@ def image_records(
     occlusion_limit: float,
     iou_threshold: float = 0.5,
     ious: list[np.ndarray] | None = None,
+    truncation_limit: float = 1.0,
 ) -> list[ImageRecord]:
     """`image_record` of every image; ious from `pairwise_ious(images)` (computed if None) can
-    be shared between occlusion limits."""
+    be shared between occlusion and truncation limits."""
     ious = pairwise_ious(images) if ious is None else ious
     return [
-        image_record(p, lab, occlusion_limit, iou_threshold, iou)
+        image_record(p, lab, occlusion_limit, iou_threshold, iou, truncation_limit)
         for (p, lab), iou in zip(images, ious, strict=True)
     ]
 
@@ -339,6 +351,7 @@ def evaluate_records(
         "best_threshold": best_threshold,
         "best_f1": best_f1,
         "per_bin": _per_bin(records, t, cat),
+        "per_truncation": _per_truncation(inside_score >= t, cat("inside_truncation")),
     }
 
 
@@ -376,12 +389,25 @@ def _per_bin(records, t, cat) -> dict:
     return out
 
 
+def _per_truncation(found: np.ndarray, truncation: np.ndarray) -> dict:
+    """Recall of the inside labels (found [Li] bool) by truncation [Li] in
+    TRUNCATION_BIN_EDGES' bins, [e_i, e_i+1) and the last one closed; NaN truncations in none."""
+    edges = np.asarray(TRUNCATION_BIN_EDGES)
+    known = ~np.isnan(truncation)
+    which = np.clip(np.searchsorted(edges, truncation[known], side="right") - 1, 0, len(edges) - 2)
+    count = np.bincount(which, minlength=len(edges) - 1)
+    hits = np.bincount(which, weights=found[known], minlength=len(edges) - 1)
+    return {"recall": np.where(count > 0, hits / np.maximum(count, 1), np.nan),
+            "num_labels": count, "edges": edges}  # fmt: skip
+
+
 def evaluate(
     images: list[tuple[Predictions, Labels]],
     occlusion_limit: float,
     score_threshold: float | None = None,
     constant_axis: np.ndarray | None = None,
     iou_threshold: float = 0.5,
+    truncation_limit: float = 1.0,
 ) -> dict:
     """The paper's metrics over images at an occlusion limit.
 
@@ -389,6 +415,8 @@ def evaluate(
     occlusion <= limit are the ground truth of F1, recall and pose errors. score_threshold:
     predictions with score >= it count (None: DEFAULT_SCORE_THRESHOLD = 0.5). constant_axis:
     [3] the baseline axis predicted for every matched fruit (e.g. the mean training axis).
+    truncation_limit: labels with truncation above it are left out of the ground truth like
+    those over the occlusion limit (1: none, the paper's definition).
 
     Returns a dict: f1, neutral_f1, precision, recall (the inside labels), position_error_mm,
     angle_error_deg (mean) and angle_error_median_deg, pitch_error_deg, yaw_error_deg (wrapped),
@@ -398,8 +426,9 @@ def evaluate(
     symmetric axis loss 'abs_cos' can learn; at most 90), num_labels,
     num_predictions, score_threshold, best_threshold and best_f1 (F1 maximised over thresholds),
     per_bin (dict of [8] arrays: recall, position_error_mm, angle_error_deg, num_labels; edges
-    [9]). Pose errors are over the matches to inside labels with score >= threshold; ratios with
-    an empty denominator are NaN.
+    [9]), per_truncation (recall and num_labels of the inside labels by truncation, [4];
+    edges [5]). Pose errors are over the matches to inside labels with score >= threshold;
+    ratios with an empty denominator are NaN.
     """
-    records = image_records(images, occlusion_limit, iou_threshold)
+    records = image_records(images, occlusion_limit, iou_threshold, None, truncation_limit)
     return evaluate_records(records, score_threshold, constant_axis)

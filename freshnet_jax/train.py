@@ -307,7 +307,8 @@ class _Throughput:
 
 
 def evaluate_members(forward, state, config, dataset, split, members, axes, mesh, best):
-    """Metrics of every member on `split` at config.test_occlusion_limit, one dict each.
+    """Metrics of every member on `split` at config.test_occlusion_limit (and
+    config.test_truncation_limit), one dict each.
 
     best=False (validation): the current variables, at the score threshold that maximises F1
     on this split (`metrics` 'best_threshold'; metrics.DEFAULT_SCORE_THRESHOLD while no
@@ -318,7 +319,9 @@ def evaluate_members(forward, state, config, dataset, split, members, axes, mesh
     images = predict_members(forward, variables, config, dataset, split, mesh)
     results = []
     for k in range(len(members)):
-        records = metrics.image_records(images[k], config.test_occlusion_limit)
+        records = metrics.image_records(
+            images[k], config.test_occlusion_limit, truncation_limit=config.test_truncation_limit
+        )
         if best:
             threshold = float(state.best_threshold[k])
         else:
@@ -446,6 +449,7 @@ def train_and_evaluate(
     tests = evaluate_members(forward, state, config, dataset, "test", members, axes, mesh, True)
     for k, (member, r) in enumerate(zip(members, tests, strict=True)):
         r = to_jsonable(dict(r, **member, test_occlusion_limit=config.test_occlusion_limit,
+                        test_truncation_limit=config.test_truncation_limit,
                         best_step=int(state.best_step[k]),
                         val_neutral_f1=float(state.best_metric[k])))  # fmt: skip
         result["members"].append(r)

@@ -30,6 +30,8 @@ import tempfile
 import cv2
 import numpy as np
 
+from freshnet_jax.geometry import box_truncation
+
 LABEL_FIELDS = (
     "fruit_id",
     "tree",
@@ -44,6 +46,7 @@ LABEL_FIELDS = (
     "calyx_visible",
     "occlusion",
     "fruit_px",
+    "truncation",
 )
 
 
@@ -64,6 +67,9 @@ class Labels:
       calyx_visible: [L] bool, the calyx pixel is inside the image and not occluded.
       occlusion: [L] float in [0, 1], occluded fruit pixels / fruit pixels inside the image.
       fruit_px: [L] int, fruit pixels inside the image.
+      truncation: [L] float in [0, 1], the fraction of the fruit's image outside the image
+        (`freshnet_jax.geometry.box_truncation` of its box): the occlusion rate counts pixels
+        inside the image only, so a fruit mostly outside the frame can read unoccluded.
     """
 
     fruit_id: np.ndarray
@@ -79,6 +85,7 @@ class Labels:
     calyx_visible: np.ndarray
     occlusion: np.ndarray
     fruit_px: np.ndarray
+    truncation: np.ndarray
 
     def __len__(self) -> int:
         return int(len(self.fruit_id))
@@ -100,7 +107,9 @@ class Labels:
 
     @staticmethod
     def from_json(rows: list[dict]) -> Labels:
-        """Inverse of `to_json`; an empty list gives empty arrays of the right shapes."""
+        """Inverse of `to_json`; an empty list gives empty arrays of the right shapes. Rows
+        written before `truncation` existed read it as NaN (`Dataset.labels` computes it)."""
+        rows = [r if "truncation" in r else dict(r, truncation=np.nan) for r in rows]
         shapes = dict(
             bbox2d=(4,), center=(3,), size=(3,), rotation=(3, 3), axis=(3,), calyx_uv=(2,)
         )
@@ -125,6 +134,12 @@ SAMPLE_FIELDS = ("id", "split", "tree", "source", "image", "depth", "K", "cam_fr
 SAMPLE_FIELDS += ("width", "height")
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def truncation(labels: Labels, sample: Sample) -> np.ndarray:
+    """[L] `Labels.truncation` of labels in `sample`'s camera (K, width, height)."""
+    args = labels.center, labels.size, labels.rotation, sample.K, sample.width, sample.height
+    return box_truncation(*args)
 
 
 def filter_occlusion(labels: Labels, max_occlusion: float | None) -> Labels:
@@ -190,9 +205,10 @@ def _check_labels(labels: Labels, where: str) -> None:
             raise ValueError(
                 f"{where}: labels.{k} has shape {shape}, expected {(n,) + shapes.get(k, ())}"
             )
-    occ = np.asarray(labels.occlusion, np.float64)
-    if n and not (np.all(np.isfinite(occ)) and occ.min() >= 0.0 and occ.max() <= 1.0):
-        raise ValueError(f"{where}: occlusion must lie in [0, 1], got {occ}")
+    for k in ("occlusion", "truncation"):
+        v = np.asarray(getattr(labels, k), np.float64)
+        if n and not (np.all(np.isfinite(v)) and v.min() >= 0.0 and v.max() <= 1.0):
+            raise ValueError(f"{where}: {k} must lie in [0, 1], got {v}")
 
 
 def _matrix(value, shape, where: str) -> np.ndarray:
@@ -444,6 +460,8 @@ class Dataset:
             raise ValueError(f"{path}: missing labels file") from e
         except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: bad labels file ({type(e).__name__}: {e})") from e
+        if np.isnan(labels.truncation).any():  # written before the field existed
+            labels.truncation = truncation(labels, sample)
         self._occlusion[sample.id] = np.asarray(labels.occlusion)
         return filter_occlusion(labels, max_occlusion)
 

@@ -24,6 +24,8 @@ then projects all fruits into one camera:
     calyx is in front of the camera and not more than the occlusion tolerance behind the full
     splat's depth there (other objects or the fruit's own near side hide it otherwise).
   - occlusion, fruit_px: `orchard.occlusion.rates` against the full splat's render.
+  - truncation: the fraction of the fruit's image outside the image, from its box
+    (`freshnet_jax.geometry.box_truncation`).
 
 The config is `orchard.occlusion.default_config()`. Per image, the caller renders the full splat
 once and passes it in (`fruits.owner` is needed only by the 'share' visibility test):
@@ -252,6 +254,9 @@ def image_labels(fruits: Fruits, camera: Camera, scene: occlusion.SceneDepth, co
         calyx_visible=calyx_visible,
         occlusion=occ[keep],
         fruit_px=fruit_px[keep],
+        truncation=geometry.box_truncation(
+            boxes.centers, boxes.sizes, boxes.rotations, K, camera.width, camera.height
+        ),
     )
 
 

@@ -63,9 +63,8 @@ def truth_labels(renderer: sr.Renderer, render: sr.Render, camera, slots, config
     boxes = geometry.canonical_boxes(geometry.transform_boxes(world, pose))
     pitch, yaw = geometry.pitch_yaw_from_axis(boxes.axes)
     depth = np.where(render.depth > 0, render.depth, np.inf)  # 0: the ray hits nothing
-    calyx_uv, calyx_visible = labels.calyx_pixels(
-        fr.calyx[idx], pose, np.asarray(camera.K, np.float64), camera, depth, config
-    )
+    K = np.asarray(camera.K, np.float64)
+    calyx_uv, calyx_visible = labels.calyx_pixels(fr.calyx[idx], pose, K, camera, depth, config)
     return Labels(
         fruit_id=idx,
         tree=np.asarray(fr.tree[idx], np.int64),
@@ -80,6 +79,9 @@ def truth_labels(renderer: sr.Renderer, render: sr.Render, camera, slots, config
         calyx_visible=calyx_visible,
         occlusion=np.asarray([vis["occlusion"] for _, vis in seen], np.float64),
         fruit_px=np.asarray([vis["pixels"] for _, vis in seen], np.int64),
+        truncation=geometry.box_truncation(
+            boxes.centers, boxes.sizes, boxes.rotations, K, camera.width, camera.height
+        ),
     )
 
 

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from freshnet_jax.geometry import box_truncation
 from orchard.dataset import (
     LABEL_FIELDS,
     DatasetWriter,
@@ -53,6 +54,24 @@ def test_round_trip(tmp_path):
     assert ds.sample("a0").origin == "photo0.jpg"
     assert len(ds.labels(ds.sample("a1"))) == 0
     assert ds.labels(ds.sample("a1")).rotation.shape == (0, 3, 3)
+
+
+def test_truncation_round_trip_and_old_label_files(tmp_path):
+    K, pose = camera(0)
+    rgb, depth = np.zeros((6, 8, 3), np.uint8), np.ones((6, 8))
+    labels = make_labels([0.1, 0.2, 0.3], truncation=[0.0, 0.25, 1.0])
+    with DatasetWriter(tmp_path / "ds", "n", "original", {}, {"train": [0]}) as w:
+        w.add("x", "train", 0, "original", rgb, depth, K, pose, labels)
+    ds = read_dataset(tmp_path / "ds")
+    _assert_labels_equal(ds.labels(ds.samples[0]), labels)
+    # A labels file written before the field existed: the reader computes it from the boxes.
+    path = tmp_path / "ds/labels/x.json"
+    rows = json.loads(path.read_text())
+    path.write_text(json.dumps([{k: v for k, v in r.items() if k != "truncation"} for r in rows]))
+    old = read_dataset(tmp_path / "ds").labels(ds.samples[0])
+    expected = box_truncation(labels.center, labels.size, labels.rotation, K, 8, 6)
+    np.testing.assert_array_equal(old.truncation, expected)
+    assert np.all(np.isfinite(expected)) and not np.array_equal(expected, labels.truncation)
 
 
 def test_depth_clipping_and_missing(tmp_path):
@@ -129,6 +148,9 @@ def test_writer_rejects_bad_samples(tmp_path):
             w.add("y", "train", 1, "original", rgb, depth[:3], K, pose, Labels.empty())
         with pytest.raises(ValueError, match="occlusion must lie in"):
             w.add("y", "train", 1, "original", rgb, depth, K, pose, make_labels([1.5]))
+        cut = make_labels([0.1, 0.2], truncation=[0.3, np.nan])
+        with pytest.raises(ValueError, match="truncation must lie in"):
+            w.add("y", "train", 1, "original", rgb, depth, K, pose, cut)
         with pytest.raises(ValueError, match="cam_from_world"):
             w.add("y", "train", 1, "original", rgb, depth, K, pose[:3], Labels.empty())
     assert [s.id for s in read_dataset(tmp_path / "ds").samples] == ["x"]

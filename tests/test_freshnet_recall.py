@@ -2,7 +2,12 @@
 
 import numpy as np
 
-from benchmarks.freshnet_recall import locations_in_boxes, num_locations, recall_table
+from benchmarks.freshnet_recall import (
+    TRUNCATION_GROUPS,
+    locations_in_boxes,
+    num_locations,
+    recall_table,
+)
 from freshnet_jax.model import default_model_config
 
 
@@ -36,10 +41,12 @@ def test_num_locations_follows_the_detection_level():
 
 
 def test_recall_table_counts_each_label_once():
-    # (occlusion, locations, best IoU): bins 0-0.2, 0.2-0.5, 0.5-0.7, 0.7-limit (limit included).
+    # (occlusion, locations, best IoU, truncation): bins 0-0.2, 0.2-0.5, 0.5-0.7, 0.7-limit
+    # (limit included).
     rows = np.array(
-        [[0.0, 5, 0.9], [0.1, 0, 0.2], [0.3, 1, 0.6], [0.6, 2, 0.4], [0.85, 3, 0.7], [0.7, 9, 0.1]]
-    )
+        [[0.0, 5, 0.9, 0.0], [0.1, 0, 0.2, 0.6], [0.3, 1, 0.6, 0.1], [0.6, 2, 0.4, 0.05],
+         [0.85, 3, 0.7, 1.0], [0.7, 9, 0.1, 0.0]]
+    )  # fmt: skip
     lines = recall_table(rows, 0.85)
     assert lines[1].split()[:3] == ["0%-20%", "2", "0.50"]
     assert "0.00 (1)" in lines[1] and "1.00 (1)" in lines[1]
@@ -47,3 +54,8 @@ def test_recall_table_counts_each_label_once():
     assert lines[3].split()[:3] == ["50%-70%", "1", "0.00"]
     assert lines[4].split()[:3] == ["70%-85%", "2", "0.50"]
     assert lines[-1].split() == ["all", "6", "0.500"]
+    cut = recall_table(rows, 0.85, 3, TRUNCATION_GROUPS)
+    assert all(h in cut[0] for h, _, _ in TRUNCATION_GROUPS)
+    assert cut[1].split()[3:] == ["1.00", "(1)", "nan", "(0)", "0.00", "(1)"]
+    assert cut[2].split()[3:] == ["nan", "(0)", "1.00", "(1)", "nan", "(0)"]
+    assert cut[4].split()[3:] == ["0.00", "(1)", "nan", "(0)", "1.00", "(1)"]  # truncation 1 in

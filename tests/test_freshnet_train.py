@@ -16,7 +16,7 @@ import pytest
 
 from configs import train_freshnet
 from freshnet_jax import train
-from freshnet_jax.geometry import pitch_yaw_from_axis, rotation_from_axis
+from freshnet_jax.geometry import box_truncation, pitch_yaw_from_axis, rotation_from_axis
 from freshnet_jax.train_state import (
     TrainState,
     make_optimizer,
@@ -64,12 +64,14 @@ def _render_sample(rng):
         uv = (K @ calyx)[:2] / calyx[2]
         px = int(hit.sum())
         ys, xs = np.nonzero(hit)
+        rotation = rotation_from_axis(axis)
+        cut = box_truncation(c[None], np.full((1, 3), 2 * RADIUS), rotation[None], K, W, H)
         rows.append(dict(
             fruit_id=i, tree=0, bbox2d=[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1],
-            center=c.tolist(), size=[2 * RADIUS] * 3, rotation=rotation_from_axis(axis).tolist(),
+            center=c.tolist(), size=[2 * RADIUS] * 3, rotation=rotation.tolist(),
             axis=axis.tolist(), pitch=float(pitch), yaw=float(yaw), calyx_uv=uv.tolist(),
             calyx_visible=bool(axis @ c < 0), occlusion=float(rng.choice([0.0, 0.3, 0.9])),
-            fruit_px=px,
+            fruit_px=px, truncation=float(cut[0]),
         ))  # fmt: skip
     z_depth = depth * rays[..., 2]
     return rgb, z_depth, K, rows

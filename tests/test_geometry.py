@@ -250,3 +250,63 @@ def test_canonical_boxes_give_an_exact_prediction_iou_one():
     # The cross-section is made square, the larger side size for both.
     lopsided = geometry.Boxes(moved.centers, np.tile([0.07, 0.08, 0.079], (6, 1)), moved.rotations)
     np.testing.assert_allclose(geometry.canonical_boxes(lopsided).sizes, sizes)
+
+
+def _ray_cast_truncation(c, s, r, K, width, height, margin=120, step=0.5):
+    """Slow reference: rays through a fine pixel grid over the image grown by `margin` px hit
+    the ellipsoid (x - c)^T R diag(2 / s)^2 R^T (x - c) = 1 or not; the fraction of the hits
+    outside [0, width] x [0, height]."""
+    u, v = np.meshgrid(
+        np.arange(-margin, width + margin, step) + step / 2,
+        np.arange(-margin, height + margin, step) + step / 2,
+    )
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    a = r @ np.diag((2.0 / s) ** 2) @ r.T
+    qa = np.einsum("...i,ij,...j->...", rays, a, rays)
+    qb = -2.0 * rays @ (a @ c)
+    qc = c @ a @ c - 1.0
+    hit = qb**2 - 4.0 * qa * qc >= 0
+    inside = (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+    assert not hit[[0, -1]].any() and not hit[:, [0, -1]].any(), "grow the margin"
+    return 1.0 - (hit & inside).sum() / hit.sum()
+
+
+def test_box_truncation_against_ray_casting():
+    K = np.array([[300.0, 0.0, 160.0], [0.0, 310.0, 100.0], [0.0, 0.0, 1.0]])
+    w, h = 320, 200
+    rng = np.random.default_rng(3)
+    centers = [[0.0, 0.0, 0.6], [-0.32, 0.05, 0.6], [0.28, -0.2, 0.5], [0.2, 0.16, 0.45]]
+    centers += [[-0.36, -0.22, 0.7], [0.1, 0.0, 0.3]]
+    centers = np.array(centers)
+    sizes = rng.uniform(0.05, 0.09, (len(centers), 3))
+    rots = Rotation.random(len(centers), random_state=4).as_matrix()
+    got = geometry.box_truncation(centers, sizes, rots, K, w, h)
+    want = [
+        _ray_cast_truncation(c, s, r, K, w, h) for c, s, r in zip(centers, sizes, rots, strict=True)
+    ]
+    assert got[0] == 0.0 and 0.2 < max(got) < 1.0
+    np.testing.assert_allclose(got, want, atol=0.01)
+
+
+def test_box_truncation_hand_cases():
+    """Spheres on the optical axis image as circles about the principal point: put it at the
+    image's edge, corner or centre and the fraction outside is known in closed form."""
+    ball = lambda z, cx, cy, w, h, r=0.05: geometry.box_truncation(  # noqa: E731
+        np.array([[0.0, 0.0, z]]), np.full((1, 3), 2 * r), np.eye(3)[None],
+        np.array([[500.0, 0.0, cx], [0.0, 500.0, cy], [0.0, 0.0, 1.0]]), w, h,
+    )[0]  # fmt: skip
+    assert ball(1.0, 320, 240, 640, 480) == 0.0
+    assert abs(ball(1.0, 0, 240, 640, 480) - 0.5) < 2e-3  # centre on the left edge
+    assert abs(ball(1.0, 0, 0, 640, 480) - 0.75) < 2e-3  # on the corner
+    assert ball(1.0, 900, 240, 640, 480) == 1.0  # wholly right of the image
+    assert ball(-1.0, 320, 240, 640, 480) == 1.0  # behind the camera
+    assert ball(0.02, 320, 240, 640, 480) == 1.0  # reaching behind the camera's plane
+    # Radius rho = f r / sqrt(z^2 - r^2) = 400 px about the centre of a 640 x 2000 image: two
+    # circular segments beyond chords 320 px from the centre lie outside.
+    r = 0.05
+    z = np.hypot(500 * r / 400, r)
+    rho, d = 500 * r / np.sqrt(z**2 - r**2), 320.0
+    np.testing.assert_allclose(rho, 400.0)
+    segment = rho**2 * np.arccos(d / rho) - d * np.sqrt(rho**2 - d**2)
+    want = 2 * segment / (np.pi * rho**2)
+    assert abs(ball(z, 320, 1000, 640, 2000) - want) < 2e-3

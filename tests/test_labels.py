@@ -110,6 +110,9 @@ def test_patch_labels_are_the_photo_labels_shifted():
         _paper(),
     )
     assert cut.bbox2d[0, 0] == 0 and cut.fruit_px[0] < photo.fruit_px[0]
+    # The patch's left edge runs through the fruit's centre: about half of it is outside.
+    assert photo.truncation[0] == patch.truncation[0] == 0.0
+    assert 0.4 < cut.truncation[0] < 0.6
 
 
 def test_world_boxes_come_from_fruit_box_once_per_fruit():

@@ -13,12 +13,14 @@ def axis_deg(pitch, yaw):
     return geometry.axis_from_pitch_yaw(np.radians(pitch), np.radians(yaw))
 
 
-def make_labels(centers, axes, occlusion, calyx_visible=None):
-    """Labels of axis-aligned 8 cm cubes (the axes are independent of the boxes here)."""
+def make_labels(centers, axes, occlusion, calyx_visible=None, truncation=None):
+    """Labels of axis-aligned 8 cm cubes (the axes are independent of the boxes here);
+    truncation [L], default 0."""
     centers, axes = np.asarray(centers, float), np.asarray(axes, float)
     pitch, yaw = geometry.pitch_yaw_from_axis(axes)
     n = len(centers)
     calyx_visible = [True] * n if calyx_visible is None else calyx_visible
+    truncation = [0.0] * n if truncation is None else truncation
     rows = [
         dict(
             fruit_id=i,
@@ -34,6 +36,7 @@ def make_labels(centers, axes, occlusion, calyx_visible=None):
             calyx_visible=bool(calyx_visible[i]),
             occlusion=float(occlusion[i]),
             fruit_px=100,
+            truncation=float(truncation[i]),
         )
         for i in range(n)
     ]
@@ -175,6 +178,34 @@ def test_hand_case_occlusion_bins():
     )
 
 
+def test_truncation_limit_and_bins():
+    pred, labels = hand_image()
+    # Label 0 (found by p0) is 60% outside the image, label 1 (found at 0.3 only) 20%.
+    labels.truncation = np.array([0.6, 0.2, 0.0])
+    paper = metrics.evaluate([(pred, labels)], occlusion_limit=0.85)
+    plain = metrics.evaluate([hand_image()], occlusion_limit=0.85)
+    _nan_equal(*({k: v for k, v in d.items() if k != "per_truncation"} for d in (paper, plain)))
+    cut = metrics.evaluate([(pred, labels)], occlusion_limit=0.85, truncation_limit=0.5)
+    # Inside: label 1 only, missed at 0.5; p0 found a label outside the limits: neutral.
+    assert cut["num_labels"] == 1 and cut["recall"] == 0.0
+    assert cut["precision"] == 0.0 and cut["neutral_f1"] == 0.0
+    neutral_precision = 2 / 4  # p0 and p1 found labels over a limit
+    assert paper["neutral_f1"] == pytest.approx(
+        2 * neutral_precision * 0.5 / (neutral_precision + 0.5)
+    )
+    assert np.isnan(cut["position_error_mm"])  # no inside label matched
+    bins = paper["per_truncation"]
+    np.testing.assert_array_equal(bins["edges"], metrics.TRUNCATION_BIN_EDGES)
+    np.testing.assert_array_equal(bins["num_labels"], [0, 1, 0, 1])  # the inside labels 0, 1
+    np.testing.assert_array_equal(bins["recall"][[1, 3]], [0.0, 1.0])
+    assert np.isnan(bins["recall"][[0, 2]]).all()
+    # Unknown truncations (NaN) are inside and in no bin.
+    labels.truncation = np.array([np.nan, 0.2, 0.0])
+    unknown = metrics.evaluate([(pred, labels)], occlusion_limit=0.85, truncation_limit=0.5)
+    assert unknown["recall"] == paper["recall"]
+    np.testing.assert_array_equal(unknown["per_truncation"]["num_labels"], [0, 1, 0, 0])
+
+
 def test_records_aggregate_over_images_and_empty_images():
     pred, labels = hand_image()
     empty_pred = make_predictions(np.zeros((0, 3)), np.zeros((0, 3)), [])
@@ -197,7 +228,7 @@ def _nan_equal(a, b):
     """Asserts that the metric dicts a and b agree (NaN equal to NaN)."""
     assert a.keys() == b.keys()
     for k in a:
-        if k == "per_bin":
+        if isinstance(a[k], dict):
             for kk in a[k]:
                 np.testing.assert_array_equal(a[k][kk], b[k][kk])
         else:

@@ -8,7 +8,7 @@ import pytest
 from configs import build_dataset
 from freshnet_jax.geometry import rotation_from_axis
 from orchard import occlusion, truth_views, views
-from orchard.dataset import read_dataset
+from orchard.dataset import read_dataset, truncation
 from tests import hole_scene as scenes
 from tests.hole_scene import HOLE, PLANE_Z, RADIUS, SPHERE_Z, F, H, K, W
 
@@ -44,6 +44,7 @@ def test_truth_labels_of_the_sphere_behind_the_hole(hole_scene):
     alone = renderer.render(K, np.eye(4), W, H, tree=0)
     lab = truth_views.truth_labels(renderer, alone, photo, [0], occlusion.default_config())
     assert lab.occlusion[0] == 0.0 and lab.calyx_visible[0]
+    assert lab.truncation[0] == 0.0  # in the middle of the image
 
 
 def test_truth_views_of_the_smoke_orchard(smoke_orchard, tmp_path):
@@ -77,5 +78,6 @@ def test_truth_views_of_the_smoke_orchard(smoke_orchard, tmp_path):
             canonical = rotation_from_axis(lab.axis[i])
             np.testing.assert_allclose(lab.rotation[i], canonical, atol=1e-6)
             np.testing.assert_allclose(lab.size[i], t["size"], atol=1e-6)
+        np.testing.assert_array_equal(lab.truncation, truncation(lab, s))
         n_labels += len(lab)
     assert n_labels == summary["labels"] > 0

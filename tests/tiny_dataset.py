@@ -6,9 +6,12 @@ from freshnet_jax.geometry import axis_from_pitch_yaw, rotation_from_axis
 from orchard.dataset import DatasetWriter, Labels
 
 
-def make_labels(occlusion, tree=0, pitch_deg=None, yaw_deg=None, first_id=0) -> Labels:
-    """L labels with the given occlusions [L] (and pitch/yaw in degrees, default 0), the other
-    fields made up but consistent (axis from pitch/yaw, rotation from axis)."""
+def make_labels(
+    occlusion, tree=0, pitch_deg=None, yaw_deg=None, first_id=0, truncation=None
+) -> Labels:
+    """L labels with the given occlusions [L] (and pitch/yaw in degrees, default 0; truncation
+    [L], default 0), the other fields made up but consistent (axis from pitch/yaw, rotation
+    from axis)."""
     occ = np.asarray(occlusion, np.float64).reshape(-1)
     n = len(occ)
     pitch = np.radians(np.zeros(n) if pitch_deg is None else np.asarray(pitch_deg, float))
@@ -29,6 +32,7 @@ def make_labels(occlusion, tree=0, pitch_deg=None, yaw_deg=None, first_id=0) -> 
         calyx_visible=occ < 0.5,
         occlusion=occ,
         fruit_px=np.arange(10, 10 + n),
+        truncation=np.zeros(n) if truncation is None else np.asarray(truncation, np.float64),
     )
 
 
