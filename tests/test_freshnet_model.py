@@ -189,6 +189,7 @@ def test_outputs_shapes_finite_unit_axes(fusion):
     assert 0.005 < float(p.mean()) < 0.02 and float(p.max()) < 0.1
 
 
+@pytest.mark.slow  # a non-default variant; 54 s of the fast set on a slow hour of this VM
 def test_detection_at_every_point():
     """With a feature propagation layer per level (`data.detection_level` 0) the locations are
     all the points, and the refiner's training candidates are the best-scoring locations of
