@@ -430,5 +430,7 @@ def evaluate(
     edges [5]). Pose errors are over the matches to inside labels with score >= threshold;
     ratios with an empty denominator are NaN.
     """
-    records = image_records(images, occlusion_limit, iou_threshold, None, truncation_limit)
+    records = image_records(
+        images, occlusion_limit, iou_threshold, truncation_limit=truncation_limit
+    )
     return evaluate_records(records, score_threshold, constant_axis)
