@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +45,28 @@ PIXELS_PER_STEP = 16384  # pixels composited together per loop step (measured on
 WALKS = 2  # independent walks over the tile groups: XLA:CPU runs them on separate cores
 ALPHA_MAX = 0.999
 MEDIAN_T = 0.5  # the median feature is taken where the transmittance falls to this
+UNROLL = (16, 8)  # list entries per loop iteration, forward and backward: fastest on CPU
+UNROLL_ENV = "GSPLAT_JAX_UNROLL"  # "F,B" overrides UNROLL (the tests compile with 4,2)
+
+
+def default_unroll() -> tuple[int, int]:
+    """(forward, backward) unroll of `composite` when not given: $GSPLAT_JAX_UNROLL as "F,B"
+    (read when a render is traced, so set it before the first one) or `UNROLL`.
+
+    The unroll changes neither images nor gradients (tests/test_rendering.py checks 16,8
+    against 1,1), only speed against compile time: 4,2 compiles a render and its VJP about
+    30% faster on the 2-core CPU and runs its loops slower.
+    """
+    value = os.environ.get(UNROLL_ENV, "")
+    if not value:
+        return UNROLL
+    try:
+        forward, backward = (int(v) for v in value.split(","))
+    except ValueError:
+        forward = backward = 0
+    if forward < 1 or backward < 1:
+        raise ValueError(f"${UNROLL_ENV}={value!r}: expected two positive integers 'F,B'")
+    return forward, backward
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,8 +363,8 @@ def composite(
     height: int,
     tile_size: int = 16,
     tiles_per_step: int | None = None,
-    unroll: int = 16,
-    unroll_backward: int = 8,
+    unroll: int | None = None,
+    unroll_backward: int | None = None,
     median_channel: int | None = None,
     surface: jax.Array | None = None,
 ) -> jax.Array:
@@ -356,7 +379,7 @@ def composite(
       width, height, tile_size: the image and its tiling.
       tiles_per_step: tiles walked together (vectorised) per step; None = 16384 pixels.
       unroll, unroll_backward: list entries composited per loop iteration in the forward and
-        backward passes (the defaults are the fastest measured on CPU).
+        backward passes; None = `default_unroll()`.
       median_channel: a feature index whose output is the median feature instead of the
         weighted sum (see the module docstring; not differentiable), or None.
       surface: optional [N, 3] (sigma_z, gx, gy) per Gaussian: the median channel, which must
@@ -366,6 +389,9 @@ def composite(
       [height, width, D] composited features (no background).
     """
     tiles_x, tiles_y = tile_grid(width, height, tile_size)
+    default_forward, default_backward = default_unroll()
+    unroll = default_forward if unroll is None else unroll
+    unroll_backward = default_backward if unroll_backward is None else unroll_backward
     if tiles_per_step is None:
         tiles_per_step = max(1, PIXELS_PER_STEP // (tile_size * tile_size))
     c = -1 if median_channel is None else int(median_channel)

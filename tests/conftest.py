@@ -3,6 +3,10 @@
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The renderer's loops unrolled 4 / 2 times instead of 16 / 8: the same images and gradients
+# (tests/test_rendering.py::test_unroll_changes_neither_the_image_nor_the_gradients checks
+# the default), about 30% less compile time, which dominates the tests on CPU.
+os.environ.setdefault("GSPLAT_JAX_UNROLL", "4,2")
 
 import pathlib  # noqa: E402
 

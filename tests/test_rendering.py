@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 import gsplat_jax
+from gsplat_jax import binning, projection, rasterize, rendering
 from gsplat_jax import gaussians as gaussians_lib
-from gsplat_jax import rendering
 from gsplat_jax.camera import Camera, intrinsics, look_at
 from tests import dense_reference
 
@@ -567,6 +567,52 @@ def test_median_depth_has_no_gradient_and_leaves_the_others_unchanged(scene, mod
     without = loss("RGB+D", False)
     for a, b in zip(with_median, without, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_unroll_changes_neither_the_image_nor_the_gradients(scene):
+    """The tests render with $GSPLAT_JAX_UNROLL=4,2 (tests/conftest.py), which compiles
+    faster: the default unroll (16, 8) and none (1, 1) composite the same image and VJP."""
+    means, quats, scales, opacities, colors, viewmat, K = _args(scene)
+    proj = projection.project(means, quats, scales, opacities, viewmat, K, W, H)
+    feats = jnp.concatenate([colors, proj.depths[:, None], jnp.ones((N, 1))], axis=1)
+    opac = jnp.where(proj.valid, proj.opacities, 0.0)
+    tile = 8
+    needed = int(binning.count_intersections(proj.means2d, proj.radii, tile, W, H))
+    bins = binning.bin_gaussians(
+        proj.means2d, proj.radii, proj.depths, proj.conics, proj.extents, tile_size=tile,
+        width=W, height=H, capacity=rendering.round_up_capacity(needed),
+    )  # fmt: skip
+    cot = _random_cotangent()
+
+    def run(unroll, unroll_backward):
+        def loss(means2d, conics, opacities, feats):
+            out = rasterize.composite(
+                means2d, conics, opacities, proj.extents, feats, bins, width=W, height=H,
+                tile_size=tile, unroll=unroll, unroll_backward=unroll_backward,
+            )  # fmt: skip
+            return jnp.sum(out * cot), out
+
+        fn = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2, 3), has_aux=True))
+        return fn(proj.means2d, proj.conics, opac, feats)
+
+    assert rasterize.UNROLL == (16, 8)
+    (_, image), grads = run(*rasterize.UNROLL)
+    (_, plain_image), plain_grads = run(1, 1)
+    assert float(jnp.max(image[..., -1])) > 0.9  # opaque pixels: the loops ran long
+    np.testing.assert_allclose(image, plain_image, rtol=1e-6, atol=1e-6)
+    for g, p in zip(grads, plain_grads, strict=True):
+        np.testing.assert_allclose(g, p, rtol=1e-5, atol=1e-6)
+
+
+def test_unroll_setting_is_read_and_checked(monkeypatch):
+    monkeypatch.setenv(rasterize.UNROLL_ENV, "3,5")
+    assert rasterize.default_unroll() == (3, 5)
+    monkeypatch.delenv(rasterize.UNROLL_ENV)
+    assert rasterize.default_unroll() == rasterize.UNROLL
+    for bad in ("4", "0,2", "a,b", "1,2,3"):
+        monkeypatch.setenv(rasterize.UNROLL_ENV, bad)
+        with pytest.raises(ValueError, match=rasterize.UNROLL_ENV):
+            rasterize.default_unroll()
 
 
 def _ray_entry(means, quats, scales, opacities, viewmat, K, u, v):
