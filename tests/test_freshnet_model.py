@@ -2,6 +2,7 @@
 that the whole network (with the loss) overfits a tiny problem."""
 
 import dataclasses
+import functools
 
 import flax.linen
 import jax
@@ -88,6 +89,17 @@ def refine_config():
 
 def init(net, batch, seed=0):
     return jax.jit(net.init)(jax.random.PRNGKey(seed), batch)
+
+
+@functools.cache
+def refiner_setup():
+    """(config, batch, variables, proposals, refine) of `refine_config()` for the refiner
+    tests: `refine(params, batch, proposals)` is jitted once for all of them."""
+    c = refine_config()
+    batch = make_batch(c)
+    variables = init(model.FreshNet(c), batch)
+    proposals = batch.gt_center[:, :3] + 0.01
+    return c, batch, variables, proposals, jax.jit(functools.partial(model.refine, c))
 
 
 def make_batch(config, n=2, seed=0):
@@ -248,12 +260,9 @@ def test_crop_patches_on_a_plane():
 
 
 def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
-    c = refine_config()
-    batch = make_batch(c)
+    c, batch, variables, proposals, refine = refiner_setup()
     net = model.FreshNet(c)
-    variables = init(net, batch)
     assert "refiner" in variables["params"]
-    proposals = batch.gt_center[:, :3] + 0.01
     out = jax.jit(lambda v, b, q: net.apply(v, b, proposals=q))(variables, batch, proposals)
     r = out.refined
     assert r.centers.shape == r.log_size.shape == r.axis.shape == (2, 3, 3)
@@ -261,8 +270,7 @@ def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
     np.testing.assert_allclose(r.centers, proposals, atol=1e-6)  # zero-initialised offsets
     np.testing.assert_allclose(jnp.exp(r.log_size), c.model.size_prior_m, rtol=1e-5)
     np.testing.assert_allclose(jnp.linalg.norm(r.axis, axis=-1), 1.0, rtol=1e-5)
-    refine = jax.jit(lambda v, b, q: model.refine(c, v["params"], b, q))
-    alone = refine(variables, batch, proposals)
+    alone = refine(variables["params"], batch, proposals)
     np.testing.assert_allclose(alone.axis, r.axis, rtol=1e-5, atol=1e-6)
     assert jax.eval_shape(net.apply, variables, batch).refined is None
     # Training, the first stage's best candidates follow the proposals (no gradient).
@@ -273,7 +281,7 @@ def test_refiner_starts_at_the_proposals_and_both_entry_points_agree():
     assert trained.refined.quality.shape == (2, 3 + n)
     # The patches see the source image: changing it changes the axes.
     dark = dataclasses.replace(batch, source_rgb=batch.source_rgb // 2)
-    moved = refine(variables, dark, proposals)
+    moved = refine(variables["params"], dark, proposals)
     assert float(jnp.abs(moved.axis - r.axis).max()) > 1e-4
 
 
@@ -310,17 +318,13 @@ def test_calyx_from_heatmap_matches_reference():
 
 
 def test_refiner_calyx_keypoint_leans_the_axis_on_the_found_calyx():
-    c = refine_config()  # the keypoint is on by default
-    batch = make_batch(c)
-    variables = init(model.FreshNet(c), batch)
+    c, batch, variables, proposals, refine = refiner_setup()  # the keypoint is on by default
     params = variables["params"]
-    proposals = batch.gt_center[:, :3] + 0.01
-    refine = jax.jit(lambda p, q: model.refine(c, p, batch, q))
 
     def with_visibility(bias):
         p = jax.tree.map(lambda x: x, params)
         p["refiner"]["calyx_visible"]["bias"] = jnp.full((1,), bias)
-        return refine(p, proposals)
+        return refine(p, batch, proposals)
 
     shown, hidden = with_visibility(30.0), with_visibility(-30.0)
     assert shown.calyx.shape == (2, 3, 3) and shown.calyx_visible.shape == (2, 3)
@@ -332,7 +336,7 @@ def test_refiner_calyx_keypoint_leans_the_axis_on_the_found_calyx():
     off = refine_config()
     off.model.refine.calyx_keypoint = False
     plain = {k: v for k, v in params["refiner"].items() if not k.startswith("calyx")}
-    alone = model.refine(off, {"refiner": plain}, batch, proposals)
+    alone = jax.jit(functools.partial(model.refine, off))({"refiner": plain}, batch, proposals)
     assert alone.calyx is None
     np.testing.assert_allclose(hidden.axis, alone.axis, atol=1e-5)
     np.testing.assert_allclose(hidden.centers, alone.centers, atol=1e-6)

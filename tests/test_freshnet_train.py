@@ -243,6 +243,7 @@ def test_smoke_writes_test_metrics(smoke_run, sphere_dataset):
         np.testing.assert_allclose(again[k], written[k], rtol=1e-6, equal_nan=True, err_msg=k)
 
 
+@pytest.mark.slow  # 90-165 s; CI's smoke sweep trains and tests the same smoke model
 def test_refiner_trains_and_gives_the_detections(sphere_dataset, tmp_path):
     c = smoke_config(sphere_dataset)
     c.model.refine.enabled = True
@@ -391,12 +392,12 @@ def test_flip_test_detections_are_mirror_equivariant():
     stages; the plain forward of a random network is not equivariant)."""
     from freshnet_jax.data import MIRROR, mirror_batch
     from freshnet_jax.model import FreshNet
-    from tests.test_freshnet_model import init, make_batch, refine_config
+    from tests.test_freshnet_model import refine_config, refiner_setup
 
     c = refine_config()
     c.post.update(score_threshold=0.0, candidate_cell_m=0.0)
-    batch = make_batch(c)
-    stacked = jax.tree.map(lambda x: x[None], init(FreshNet(c), batch))
+    _, batch, variables, _, _ = refiner_setup()  # the network of refine_config()
+    stacked = jax.tree.map(lambda x: x[None], variables)
 
     def detections(flip):
         c.post.flip_test = flip
