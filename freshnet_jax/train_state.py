@@ -106,7 +106,7 @@ class TrainState:
 
 
 def init_state(model, optimizer, members: list[dict], example_batch) -> TrainState:
-    """Initialises one model per member (vmapped over the per-member seeds).
+    """Initialises one model per member (mapped over the per-member seeds).
 
     example_batch: a `Batch` of the shapes training uses (its values only shape the init).
     """
@@ -123,7 +123,9 @@ def init_state(model, optimizer, members: list[dict], example_batch) -> TrainSta
         )
         return variables, optimizer.init(variables["params"]), k_train
 
-    variables, opt_state, keys = jax.jit(jax.vmap(init_one))(seeds)
+    # lax.map, not vmap: rbg's bits under vmap differ from one key's alone, and a member must
+    # initialise as it does trained alone (config.sweep_index).
+    variables, opt_state, keys = jax.jit(lambda s: jax.lax.map(init_one, s))(seeds)
     m = len(members)
     return TrainState(
         variables=variables, opt_state=opt_state, key=keys, step=jnp.int32(0),
