@@ -116,7 +116,7 @@ def init_state(model, optimizer, members: list[dict], example_batch) -> TrainSta
         k_params, k_dropout, k_train = jax.random.split(jax.random.key(seed), 3)
         # The initialisers draw from an "rbg" key made from k_params' bits: XLA compiles one
         # RngBitGenerator per parameter much faster than threefry's loop (the smoke model's
-        # init_state 24 -> 8 s on the 2-core CPU); training keeps the threefry keys.
+        # init_state 24 -> 9 s on the 2-core CPU); training keeps the threefry keys.
         k_params = jax.random.wrap_key_data(jax.random.bits(k_params, (4,), jnp.uint32), impl="rbg")
         variables = model.init(
             {"params": k_params, "dropout": k_dropout}, example_batch, train=False
