@@ -54,8 +54,8 @@ def default_unroll() -> tuple[int, int]:
     (read when a render is traced, so set it before the first one) or `UNROLL`.
 
     The unroll changes neither images nor gradients (tests/test_rendering.py checks 16,8
-    against 1,1), only speed against compile time: 4,2 compiles a render and its VJP about
-    30% faster on the 2-core CPU and runs its loops slower.
+    against 1,1), only run time against compile time: 16,8 ran fastest on CPU, and 4,2
+    compiles a render and its VJP about 30% faster on the 2-core CPU.
     """
     value = os.environ.get(UNROLL_ENV, "")
     if not value:

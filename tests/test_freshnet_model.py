@@ -91,6 +91,11 @@ def init(net, batch, seed=0):
     return jax.jit(net.init)(jax.random.PRNGKey(seed), batch)
 
 
+def make_batch(config, n=2, seed=0):
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(jnp.asarray, data.collate([scene(rng, config) for _ in range(n)]))
+
+
 @functools.cache
 def refiner_setup():
     """(config, batch, variables, proposals, refine) of `refine_config()` for the refiner
@@ -100,11 +105,6 @@ def refiner_setup():
     variables = init(model.FreshNet(c), batch)
     proposals = batch.gt_center[:, :3] + 0.01
     return c, batch, variables, proposals, jax.jit(functools.partial(model.refine, c))
-
-
-def make_batch(config, n=2, seed=0):
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(jnp.asarray, data.collate([scene(rng, config) for _ in range(n)]))
 
 
 def test_sample_image_matches_reference():
