@@ -11,7 +11,9 @@ orbit views rendered (RGB + depth + labels) per second, and the
 occlusion report of each against the orchard's exact truth (visibility.jsonl): mae, bias
 (percentage points) and the mean estimate on truly unoccluded fruits; and 'truth-silhouette',
 the floor the splat sets: the true fruit meshes' silhouettes and depths in the same depth test
-on the same labels. The annotations are
+on the same labels. The suffix '/colour' marks the runs with the photo's colours moving the
+depth test's edges (`labels.colour_refine`, on by default; off in the runs without it). The
+annotations are
 simulated on the splat's dense point cloud, as the dataset build does. With --mesh-splat the
 splat is built from the orchard's meshes (orchard.mesh_splat), which isolates the labelling
 from the reconstruction's errors.
@@ -42,15 +44,16 @@ def _mesh_splat(orchard_dir: pathlib.Path):
     return mesh_splat.mesh_to_gaussians(*synthetic.load_world(orchard_dir))
 
 
-def _truth_silhouettes(orchard_dir, splat, names, cams, keys, config) -> dict:
+def _truth_silhouettes(orchard_dir, splat, names, cams, images, keys, config) -> dict:
     """The floor the splat sets: the true fruit meshes' silhouettes and exact depths in the
-    same depth test against the splat's render, on the labels `keys` {(image, fruit id)}."""
+    same test against the splat's render (and the photos `images` where `config.colour_refine`),
+    on the labels `keys` {(image, fruit id)}."""
     from orchard import synthetic, synthetic_render
 
     renderer = synthetic_render.Renderer(*synthetic.load_world(orchard_dir))
     truth = build.read_truth(orchard_dir)
     est, tru = [], []
-    for name, cam in zip(names, cams, strict=True):
+    for name, cam, image in zip(names, cams, images, strict=True):
         fids, sils = [], []
         for fid in sorted(fid for n, fid in keys if n == name):
             res = renderer.fruit_depth(fid, cam.K, cam.cam_from_world, cam.width, cam.height)
@@ -58,7 +61,8 @@ def _truth_silhouettes(orchard_dir, splat, names, cams, keys, config) -> dict:
                 (x0, y0, _, _), depth = res
                 fids.append(fid)
                 sils.append(occlusion.Silhouette(x0, y0, np.isfinite(depth), depth))
-        occ, *_ = occlusion.rates(sils, occlusion.scene_depth(splat, cam, config), config)
+        sd = occlusion.scene_depth(splat, cam, config, image=image)
+        occ, *_ = occlusion.rates(sils, sd, config)
         est += occ.tolist()
         tru += [truth[(name, fid)] for fid in fids]
     return occlusion.occlusion_report(np.asarray(est), np.asarray(tru))
@@ -101,31 +105,37 @@ def main() -> None:
     idx = list(range(0, scene.num_images, step))[: args.photos]
     cams = scene_io.cameras(scene, idx)
     names = [pathlib.Path(scene.names[i]).name for i in idx]
+    images = scene_io.load_images(scene, idx)
 
     results = {}
     modes = args.depth_modes.split(",")
     variants = [
-        (m, sil, "depth", d)
+        (m, sil, "depth", d, colour)
         for d in modes
-        for m, sil in [("paper", "ellipsoid"), ("ours", "ellipsoid"), ("ours", "gaussians")]
+        for m, sil, colour in [
+            ("paper", "ellipsoid", False),
+            ("ours", "ellipsoid", False),
+            ("ours", "ellipsoid", True),
+            ("ours", "gaussians", False),
+        ]
     ]
-    variants += [("ours", "gaussians", "share", "ED")]
+    variants += [("ours", "gaussians", "share", "ED", False)]
     labelled = set()  # (image, fruit id) of the default labels with a truth
-    for method, silhouette, visibility, depth_mode in variants:
+    for method, silhouette, visibility, depth_mode, colour in variants:
         cfg = ml_collections.ConfigDict(config.labels.to_dict())
         cfg.method, cfg.silhouette = method, silhouette
-        cfg.visibility, cfg.depth_mode = visibility, depth_mode
+        cfg.visibility, cfg.depth_mode, cfg.colour_refine = visibility, depth_mode, colour
         variant = method + ("/gaussians" if method == "ours" and silhouette == "gaussians" else "")
         variant += "" if visibility == "depth" else f"/{visibility}"
         variant += "" if depth_mode == "ED" else f"/{depth_mode}"
-        labels.image_labels(
-            fruits, cams[0], occlusion.scene_depth(splat, cams[0], cfg, fruits.owner), cfg
-        )  # warm-up
-        keys = ("method", "silhouette", "visibility", "depth_mode")
+        variant += "/colour" if colour else ""
+        sd0 = occlusion.scene_depth(splat, cams[0], cfg, fruits.owner, image=images[0])
+        labels.image_labels(fruits, cams[0], sd0, cfg)  # warm-up
+        keys = ("method", "silhouette", "visibility", "depth_mode", "colour_refine")
         is_default = all(cfg[k] == config.labels[k] for k in keys)
         est, tru, count, t0 = [], [], 0, time.perf_counter()
-        for name, cam in zip(names, cams, strict=True):
-            sd = occlusion.scene_depth(splat, cam, cfg, fruits.owner)
+        for name, cam, image in zip(names, cams, images, strict=True):
+            sd = occlusion.scene_depth(splat, cam, cfg, fruits.owner, image=image)
             lab = labels.image_labels(fruits, cam, sd, cfg)
             count += len(lab)
             for fid, occ in zip(lab.fruit_id.tolist(), lab.occlusion.tolist(), strict=True):
@@ -142,10 +152,12 @@ def main() -> None:
               f"{_summary(report)}")  # fmt: skip
     if not labelled:
         print(f"truth-silhouette: needs {config.labels.depth_mode} in --depth-modes")
-    else:
-        variant = f"truth-silhouette/{config.labels.depth_mode}"
+    for colour in (False, True) if labelled else ():
+        cfg = ml_collections.ConfigDict(config.labels.to_dict())
+        cfg.colour_refine = colour
+        variant = f"truth-silhouette/{cfg.depth_mode}" + ("/colour" if colour else "")
         results[variant] = _truth_silhouettes(
-            orchard_dir, splat, names, cams, labelled, config.labels
+            orchard_dir, splat, names, cams, images, labelled, cfg
         )
         print(f"{variant:22s}: the true meshes' silhouettes; {_summary(results[variant])}")
 

@@ -190,7 +190,7 @@ def build_original(config, scene, splat, fruits, trees, tree_gs, out: pathlib.Pa
             stem = pathlib.Path(name).stem
             for suffix, cam, patch in _photo_cameras(photo_cam, config.patches):
                 img = image if patch is None else views.crop_image(image, *patch)
-                sd = occlusion.scene_depth(splat, cam, config.labels, fruits.owner)
+                sd = occlusion.scene_depth(splat, cam, config.labels, fruits.owner, image=img)
                 lab = labels.image_labels(fruits, cam, sd, config.labels)
                 if truth is not None and patch is None and len(lab):
                     alt = labels.image_labels(fruits, cam, sd, other_cfg)

@@ -34,7 +34,9 @@ ellipsoid reads as well as the truth's own silhouette would: with the exact frui
 silhouette and depth in the same test against the splat's surface depth, mae 5.97 points and
 3.3% on unoccluded fruits; 'ellipsoid' 6.06 / 3.3%; 'gaussians' 7.07 / 7.2% (its silhouettes
 overlap the true ones with a median IoU of 0.72, 8.6 mm behind the true surface). What is left
-is the splat's depth of what lies in front of the fruits.
+is the splat's depth of what lies in front of the fruits; where the labelled photo is given,
+`colour_refine` (on by default) moves the depth test's edges to the photo's (on the splat
+made again on 2026-12-22, its 10 photos: 5.83 -> 4.75 points; orchard/colour_refine.py).
 
 Measured against the synthetic orchard's truth (default config, 600 x 400 photos, fruits of
 ~150 px, every 8th photo: 541 labels, 37 with true occlusion <= 2%; clouds of ~2000 points per
@@ -67,6 +69,7 @@ import numpy as np
 from gsplat_jax import binning, rendering, sh
 from gsplat_jax.camera import Camera, camera_center, crop_intrinsics
 from gsplat_jax.gaussians import Gaussians
+from orchard import colour_refine
 
 METHODS = ("paper", "ours")
 SILHOUETTES = ("ellipsoid", "gaussians")  # of 'ours'
@@ -98,6 +101,15 @@ def default_config() -> ml_collections.ConfigDict:
     # (benchmarks/labels, 522 labels) SD 6.1 / 3.3%, MD 7.1 / 3.5%, ED 12.8 / 1.8% (ED
     # underestimates: bias -8.3).
     c.depth_mode = "SD"
+    # 'ours': the image's colours move the depth test's occluder edges (orchard.colour_refine)
+    # where the labelled image is given (photos and their patches; an orbit view is the
+    # splat's own render, whose colour edges are its depth edges).
+    c.colour_refine = True
+    c.colour_bins = 8  # cells per RGB channel of the image's colour model
+    c.colour_band_px = 2.0  # pixels this close to the depth test's visible/occluded edge move
+    c.colour_min_llr = 1.0  # the log-likelihood ratio a pixel needs to change side
+    c.colour_rim_px = 1.0  # pixels this close to the silhouette's outline never turn occluded
+    c.colour_min_samples = 50  # confident pixels of each kind an image needs
     return c
 
 
@@ -122,13 +134,15 @@ class SceneDepth:
     [H, W]; with fruit owners given, also fruit_weight [H, W] (the summed blending weight of
     all fruits' Gaussians) and fruit_index [H, W] (their weighted mean of fruit index + 1; 0
     where no fruit contributes); when asked for, rgb [H, W, 3] the splat's colours on a black
-    background (not clipped)."""
+    background (not clipped); when given, image [H, W, 3] the labelled image itself (uint8
+    RGB or float in [0, 1]; `colour_refine`)."""
 
     depth: np.ndarray
     alpha: np.ndarray
     fruit_weight: np.ndarray | None = None
     fruit_index: np.ndarray | None = None
     rgb: np.ndarray | None = None
+    image: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -155,7 +169,9 @@ class FruitGaussians:
     opacities: np.ndarray
 
 
-def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None, rgb=False) -> SceneDepth:
+def scene_depth(
+    gaussians: Gaussians, camera: Camera, config, owner=None, rgb=False, image=None
+) -> SceneDepth:
     """The full splat's render for the occlusion tests, once per image, shared by its fruits.
 
     One pass renders every channel asked for: the depth, the fruits' weight channels when
@@ -168,8 +184,15 @@ def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None, rgb=Fa
       owner: optional [N] int, the index of the fruit each Gaussian belongs to (-1: none),
         e.g. `orchard.labels.Fruits.owner`; needed by 'ours' with visibility 'share'.
       rgb: also render the splat's colours (its SH seen from the camera) into `SceneDepth.rgb`.
+      image: optional [H, W, 3] the photo (or patch) being labelled, kept as
+        `SceneDepth.image` for the 'ours' method's `colour_refine`.
     """
     mode = _depth_mode(config)
+    if image is not None and np.shape(image) != (camera.height, camera.width, 3):
+        raise ValueError(
+            f"scene_depth: image {np.shape(image)} does not match the camera "
+            f"({camera.height}, {camera.width}, 3)"
+        )
     feats = []
     if rgb:
         centre = camera_center(jnp.asarray(camera.cam_from_world, jnp.float32), xnp=jnp)
@@ -200,7 +223,7 @@ def scene_depth(gaussians: Gaussians, camera: Camera, config, owner=None, rgb=Fa
     depth = np.where((alpha >= config.scene_min_alpha) & (depth > 0), depth, np.inf)
     return SceneDepth(
         depth, alpha, weight, None if index is None else index.astype(np.float32),
-        out[..., :3] if rgb else None,
+        out[..., :3] if rgb else None, image,
     )  # fmt: skip
 
 
@@ -491,7 +514,9 @@ def silhouettes(method: str, camera: Camera, config, *, points_cam=None, gaussia
 
 
 def rates(sils: list, scene: SceneDepth, config, index=None):
-    """Occlusion of each fruit from its silhouette and the full splat's render.
+    """Occlusion of each fruit from its silhouette and the full splat's render; for 'ours'
+    with `colour_refine` and `scene.image` given, the depth test's edges then moved to the
+    image's (`orchard.colour_refine`).
 
     Args:
       sils: F `Silhouette`s or None.
@@ -526,6 +551,11 @@ def rates(sils: list, scene: SceneDepth, config, index=None):
                 occluded[f] = s.mask & (s.depth - scene.depth[win] > tol)
         else:
             raise ValueError(f"visibility must be 'share' or 'depth', got {config.visibility!r}")
+    if config.method == "ours" and config.colour_refine and scene.image is not None:
+        occluded = colour_refine.refine(scene.image, sils, occluded, config)
+    for f, s in enumerate(sils):
+        if s is None:
+            continue
         px[f] = int(s.mask.sum())
         occ[f] = occluded[f].sum() / max(px[f], 1)
         ys, xs = np.nonzero(s.mask)
