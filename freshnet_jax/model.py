@@ -460,7 +460,10 @@ class CalyxHeatmap(nn.Module):
         sh, sw = -(-fine.shape[1] // coarse.shape[1]), -(-fine.shape[2] // coarse.shape[2])
         y = jnp.repeat(jnp.repeat(y, sh, axis=1), sw, axis=2)[:, : fine.shape[1], : fine.shape[2]]
         y = nn.relu(nn.GroupNorm(num_groups=self.groups)(y + nn.Dense(c)(fine)))
-        return nn.Dense(1)(y)[..., 0]
+        # No bias: the logits only meet a softmax over the cells (`calyx_from_heatmap`), so a
+        # bias would get a gradient of exactly zero, and Adam would turn its float noise into
+        # steps of up to the learning rate.
+        return nn.Dense(1, use_bias=False)(y)[..., 0]
 
 
 def calyx_from_heatmap(logits, patches):

@@ -142,6 +142,20 @@ def _assert_close(a: dict, b: dict, atol=1e-5, rtol=1e-4):
         np.testing.assert_allclose(a[k], b[k], atol=atol, rtol=rtol, err_msg=k)
 
 
+def _assert_same_training(a: dict, b: dict, learning_rate: float):
+    """Parameters {path: array} of two runs of the same training whose sums ran in other
+    orders (vmapped or not, one device or two). Adam divides by the gradient's running scale,
+    so where a gradient is float noise around zero (a relu channel dead at the first steps;
+    measured on the smoke model: second moments ~1e-16), the noise becomes a step of up to the
+    learning rate: single entries may differ by up to it, on average far less. Measured (lr
+    2e-3): vmapped against alone 7 of 7,925 entries over 1e-5, at most 7.3e-4, mean 1.6e-7;
+    two devices against one at most 3.8e-4 (the same GroupNorm bias entry)."""
+    _assert_close(a, b, atol=learning_rate, rtol=0)
+    diff = np.concatenate([np.abs(a[k] - b[k]).ravel() for k in a])
+    assert diff.mean() < 1e-6, diff.mean()
+    assert (diff > 1e-5).mean() < 0.01, (diff > 1e-5).sum()
+
+
 @pytest.fixture(scope="module")
 def smoke_run(sphere_dataset, tmp_path_factory):
     workdir = str(tmp_path_factory.mktemp("smoke"))
@@ -315,7 +329,8 @@ def test_vmapped_members_equal_separate_runs(sphere_dataset, tmp_path):
         )
         for key in REQUIRED:
             np.testing.assert_allclose(r[key], member_file[key], rtol=1e-5, equal_nan=True)
-        _assert_close({p: v[k : k + 1] for p, v in joint.items()}, _params(one))
+        mine = {p: v[k : k + 1] for p, v in joint.items()}
+        _assert_same_training(mine, _params(one), c.optimizer.learning_rate)
 
 
 @pytest.mark.slow
@@ -334,12 +349,9 @@ def test_two_devices_equal_one(smoke_run, sphere_dataset, compilation_cache, tmp
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     subprocess.run([sys.executable, "-c", code, sphere_dataset, str(tmp_path)], env=env,
                    check=True, cwd=root)  # fmt: skip
-    # Reduction order differs across devices, and Adam turns the sign of a near-zero
-    # gradient into a full step: single entries may differ by ~lr, on average far less.
+    # Reduction order differs across devices: `_assert_same_training`.
     two, one = _params(str(tmp_path)), _params(workdir)
-    _assert_close(two, one, atol=3e-4, rtol=0)
-    diff = np.concatenate([np.abs(two[k] - one[k]).ravel() for k in one])
-    assert diff.mean() < 1e-6, diff.mean()
+    _assert_same_training(two, one, smoke_config(sphere_dataset).optimizer.learning_rate)
     np.testing.assert_allclose(_losses(str(tmp_path)), _losses(workdir), rtol=1e-4)
 
 
@@ -376,7 +388,7 @@ def test_two_processes_equal_one(smoke_run, sphere_dataset, compilation_cache, t
     assert [p.returncode for p in procs] == [0, 0], logs[0][-3000:] + logs[1][-3000:]
     assert "process 1 of 2, 1 local / 2 global devices" in logs[1]
     two, one = _params(str(out)), _params(workdir)
-    _assert_close(two, one, atol=3e-4, rtol=0)  # as two devices of one process
+    _assert_same_training(two, one, smoke_config(sphere_dataset).optimizer.learning_rate)
     np.testing.assert_allclose(_losses(str(out)), _losses(workdir), rtol=1e-4)
     with open(out / "metrics.jsonl") as f:
         steps = [json.loads(line)["step"] for line in f]
