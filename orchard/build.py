@@ -84,10 +84,6 @@ def trees_by_split(trees) -> dict:
     return out
 
 
-def _to_uint8(rgb) -> np.ndarray:
-    return np.clip(np.round(np.asarray(rgb, np.float32) * 255.0), 0, 255).astype(np.uint8)
-
-
 def load_annotations(config, scene_dir: pathlib.Path, splat, trees, out: pathlib.Path):
     """The 3D annotations (list[FruitCloud]) of `config.annotations`, written to
     out/annotations3d; for simulated ones also out/dense_cloud.ply."""
@@ -259,7 +255,7 @@ def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
             depth = np.where(np.asarray(alpha) >= config.masking.alpha_threshold, depth, 0.0)
             lab = labels.image_labels(fruits, cam, sd, config.labels)
             writer.add(
-                sample_id, t.split, tid, "rendered", _to_uint8(rgb), depth,
+                sample_id, t.split, tid, "rendered", scene_io.to_uint8(rgb), depth,
                 K, pose, lab.select(lab.tree == tid), origin=f"tree {tid} view {k}",
             )  # fmt: skip
             bar.update(j + 1, stage="orbit views")

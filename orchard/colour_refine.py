@@ -35,6 +35,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from gsplat_jax.io import scene as scene_io
+
 
 def _distance_to(mask: np.ndarray) -> np.ndarray:
     """[h, w] Euclidean distance (pixels) of every pixel to the nearest True pixel of mask
@@ -50,13 +52,6 @@ def _colour_cells(rgb: np.ndarray, bins: int) -> np.ndarray:
     return (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
 
 
-def _as_uint8(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype == np.uint8:
-        return image
-    return np.clip(np.round(image.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
-
-
 def refine(image: np.ndarray, sils: list, occluded: list, config) -> list:
     """The depth test's occluded masks moved to the image's colour edges (module docstring).
 
@@ -69,7 +64,7 @@ def refine(image: np.ndarray, sils: list, occluded: list, config) -> list:
     Returns:
       F masks [h, w] bool (or None), the refined occluded pixels.
     """
-    image = _as_uint8(image)
+    image = scene_io.to_uint8(np.asarray(image))
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"colour refinement needs an [H, W, 3] RGB image, got {image.shape}")
     bins, band = int(config.colour_bins), float(config.colour_band_px)

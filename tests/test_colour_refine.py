@@ -22,9 +22,10 @@ def _config(**kw):
     return c
 
 
-def _disc() -> np.ndarray:
+def _disc(radius: float = RADIUS) -> np.ndarray:
+    """[SIZE, SIZE] the pixels whose centres lie within `radius` of the fruit's centre."""
     rows, cols = np.mgrid[:SIZE, :SIZE] + 0.5
-    return (cols - CENTER[0]) ** 2 + (rows - CENTER[1]) ** 2 <= RADIUS**2
+    return (cols - CENTER[0]) ** 2 + (rows - CENTER[1]) ** 2 <= radius**2
 
 
 def _photo(leaf_edge: int = LEAF_EDGE) -> np.ndarray:
@@ -37,10 +38,8 @@ def _photo(leaf_edge: int = LEAF_EDGE) -> np.ndarray:
 
 def _silhouette(pad: int = 0) -> occlusion.Silhouette:
     """The fruit's silhouette (the disc grown by `pad` pixels) as a crop at (5, 5), at 1 m."""
-    rows, cols = np.mgrid[:SIZE, :SIZE] + 0.5
-    mask = (cols - CENTER[0]) ** 2 + (rows - CENTER[1]) ** 2 <= (RADIUS + pad) ** 2
-    crop = (slice(5, 35), slice(5, 35))
-    return occlusion.Silhouette(5, 5, mask[crop], np.where(mask[crop], 1.0, np.inf))
+    mask = _disc(RADIUS + pad)[5:35, 5:35]
+    return occlusion.Silhouette(5, 5, mask, np.where(mask, 1.0, np.inf))
 
 
 def _scene(splat_edge: int, image=True, leaf_edge: int = LEAF_EDGE) -> occlusion.SceneDepth:

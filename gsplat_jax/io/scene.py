@@ -262,6 +262,14 @@ def _load_one(scene: SceneData, i: int) -> np.ndarray:
     return image
 
 
+def to_uint8(rgb) -> np.ndarray:
+    """[..., 3] uint8 RGB of colours in [0, 1] (rounded, clipped), e.g. a render; uint8
+    input (a photo as `load_images` gives it) is returned as it is."""
+    if isinstance(rgb, np.ndarray) and rgb.dtype == np.uint8:
+        return rgb
+    return np.clip(np.round(np.asarray(rgb, np.float32) * 255.0), 0, 255).astype(np.uint8)
+
+
 def load_images(scene: SceneData, indices=None, num_threads: int = 4) -> list[np.ndarray]:
     """Decodes and downscales images. indices: default all -> list of uint8 RGB [H_i, W_i, 3].
 
