@@ -23,7 +23,6 @@ to build the default synthetic orchard's dataset.
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import os
 import tempfile
@@ -32,6 +31,7 @@ import time
 import jax
 from absl import logging
 
+from benchmarks import parse_sets
 from configs import train_freshnet
 from freshnet_jax.train import train_and_evaluate
 
@@ -93,17 +93,6 @@ def truncation_recall(per_truncation: dict) -> str:
         close = "]" if i == len(e) - 2 else ")"
         cells.append(f"[{e[i]:g}, {e[i + 1]:g}{close} {float(r):.2f} (n={int(n)})")
     return ", ".join(cells)
-
-
-def parse_sets(items):
-    out = {}
-    for item in items:
-        key, _, text = item.partition("=")
-        try:
-            out[key] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            out[key] = text
-    return out
 
 
 def main():

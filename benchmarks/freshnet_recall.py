@@ -24,7 +24,7 @@ import os
 import numpy as np
 from absl import logging
 
-from benchmarks.freshnet import parse_sets
+from benchmarks import parse_sets
 from configs import train_freshnet
 from freshnet_jax import data, metrics, train
 from freshnet_jax.train_state import restore_best_variables

@@ -1,11 +1,12 @@
 """Training quality and speed on the shared bust photos (23 real images, every 8th held out).
 
     python -m benchmarks.train_bust [--downscale 4] [--steps 1000,3000,7000] [--workdir DIR] \
-        [--init sfm|random|sfm+random --init-num-points N]
+        [--init sfm|random|sfm+random --init-num-points N] [--set key=value ...]
 
 Trains with configs/train_splat.py on ../shared/data/bust, stopping at each checkpoint of
 `--steps` (each stage resumes the previous one from its checkpoint), and prints held-out PSNR
-and SSIM, seconds per step, Gaussians alive, the wall time so far and the process's peak RSS;
+and SSIM (mean over the held-out views, then each view's PSNR), seconds per step, Gaussians
+alive, the wall time so far and the process's peak RSS;
 then, on the final state, the time of a whole training step beside that of the renderer's
 forward+backward alone (median of 10), which says how much of a step the rest (SSIM, Adam,
 MCMC) takes. Runs on whatever device JAX picks; use `--downscale 1` on a GPU for full
@@ -25,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import logging
 
+from benchmarks import parse_sets
 from configs import train_splat
 from gsplat_jax import train
 from gsplat_jax.io import scene_extent
@@ -86,6 +88,7 @@ def main():
     parser.add_argument("--init", default="sfm", help="sfm | random | sfm+random")
     parser.add_argument("--init-num-points", type=int, default=20_000, help="random ones")
     parser.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
+    parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
     args = parser.parse_args()
     if not BUST.exists():
         raise SystemExit(f"error: {BUST} not found (the shared data folder beside the repo)")
@@ -98,9 +101,10 @@ def main():
     config.downscale = args.downscale
     config.cap_max = args.cap_max
     config.init, config.init_num_points = args.init, args.init_num_points
+    config.update_from_flattened_dict(parse_sets(args.set))
     config.max_steps = stages[-1]  # the learning-rate schedule spans the whole run
     print(f"bust at 1/{args.downscale}, cap_max {args.cap_max}, init {args.init}, "
-          f"workdir {workdir}")  # fmt: skip
+          f"overrides {args.set}, workdir {workdir}")  # fmt: skip
     header = ("steps", "psnr", "ssim", "s/step", "alive", "wall s", "RSS GiB")
     print(" ".join(f"{h:>8}" for h in header))
     start = time.perf_counter()
@@ -110,7 +114,8 @@ def main():
         row = (f"{stop}", f"{result['psnr']:.2f}", f"{result['ssim']:.4f}",
                f"{result['seconds_per_step'] or float('nan'):.3f}", f"{result['num_gaussians']}",
                f"{time.perf_counter() - start:.0f}", f"{rss:.2f}")  # fmt: skip
-        print(" ".join(f"{v:>8}" for v in row), flush=True)
+        views = ", ".join(f"{name} {m['psnr']:.2f}" for name, m in result["per_view"].items())
+        print(" ".join(f"{v:>8}" for v in row) + f"  ({views})", flush=True)
     print(step_breakdown(config, workdir))
 
 

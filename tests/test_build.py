@@ -3,14 +3,16 @@
 import json
 import pathlib
 import shutil
+import types
 
 import cv2
 import numpy as np
 import pytest
 
 from configs import build_dataset
-from gsplat_jax.io import ply
-from orchard import build
+from gsplat_jax.io import colmap, ply
+from gsplat_jax.io import scene as scene_io
+from orchard import build, views
 from orchard.dataset import read_dataset
 
 
@@ -66,6 +68,46 @@ def test_read_truth_keys_by_image_and_fruit(smoke_orchard):
     truth = build.read_truth(smoke_orchard)
     first = json.loads((smoke_orchard / "visibility.jsonl").read_text().splitlines()[0])
     assert truth[(first["image"], first["fruit_id"])] == first["occlusion"]
+
+
+class _Stop(Exception):
+    """Ends a build early in the test below."""
+
+
+@pytest.mark.parametrize("patch_size", [0, 64])
+def test_build_original_gives_the_labels_the_photo_or_its_patch(
+    smoke_orchard, tmp_path, monkeypatch, patch_size
+):
+    """The occlusion test of a photo (or a patch of it) gets that photo's pixels, for the
+    colour refinement; stopped after the first photo's cameras, which leaves no dataset."""
+    config = _config(smoke_orchard)
+    config.patches.rows, config.patches.cols, config.patches.size = 2, 3, patch_size
+    photos = colmap.load_colmap(smoke_orchard, downscale=int(config.downscale), test_every=0)
+    camera = scene_io.cameras(photos)[0]
+    expected = [scene_io.load_images(photos, [0])[0]]
+    if patch_size:
+        corners = views.patch_grid(camera.width, camera.height, 2, 3, patch_size)
+        expected = [views.crop_image(expected[0], x0, y0, patch_size) for x0, y0 in corners]
+    seen = []
+
+    def scene_depth(splat, cam, cfg, owner, image=None, **kwargs):
+        seen.append((cam, image))
+        if len(seen) == len(expected):
+            raise _Stop
+        return None
+
+    monkeypatch.setattr(build.occlusion, "scene_depth", scene_depth)
+    monkeypatch.setattr(build.labels, "image_labels", lambda *a, **k: [])  # no labels
+    monkeypatch.setattr(build, "_full_depth", lambda *a, **k: None)
+    monkeypatch.setattr(build.masking, "split_by_tree", lambda *a, **k: [])
+    fruits = types.SimpleNamespace(owner=None)
+    with pytest.raises(_Stop):
+        build.build_original(config, photos, None, fruits, [], {}, tmp_path / "original")
+    assert list(tmp_path.iterdir()) == []
+    assert len(seen) == len(expected)
+    for (cam, image), want in zip(seen, expected, strict=True):
+        assert image is not None and image.shape == (cam.height, cam.width, 3)
+        np.testing.assert_array_equal(image, want)
 
 
 @pytest.mark.slow
