@@ -10,7 +10,9 @@ def parse_sets(items: list[str]) -> dict:
     `ConfigDict.update_from_flattened_dict`; a value that is not a Python literal stays text."""
     out = {}
     for item in items:
-        key, _, text = item.partition("=")
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"error: --set {item!r}: expected key=value, e.g. mcmc.grow_rate=0.2")
         try:
             out[key] = ast.literal_eval(text)
         except (ValueError, SyntaxError):
