@@ -1,6 +1,7 @@
 r"""Labelling speed and occlusion accuracy of the annotation pipeline (orchard.build).
 
-  python -m benchmarks.labels --orchard=ORCHARD_DIR --splat=SPLAT_PLY [--photos=20] [--views=20]
+  python -m benchmarks.labels --orchard=ORCHARD_DIR --splat=SPLAT_PLY [--photos=20] [--views=20] \
+      [--set labels.depth_tolerance_m=0.01 ...]
   python -m benchmarks.labels --orchard=ORCHARD_DIR --mesh-splat   # the near-perfect splat
 
 Prints labels per second with each occlusion method on the orchard's photos ('paper'; 'ours'
@@ -31,6 +32,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from benchmarks import parse_sets
 from gsplat_jax.camera import Camera
 from gsplat_jax.io import colmap, ply
 from gsplat_jax.io import scene as scene_io
@@ -81,10 +83,12 @@ def main() -> None:
         default="ED,MD,SD",
         help="depths of the depth test to compare (labels.depth_mode)",
     )
+    p.add_argument("--set", nargs="*", default=[], help="build config overrides: a.b=value")
     args = p.parse_args()
     orchard_dir = pathlib.Path(args.orchard)
     config = build.default_config()
     config.annotations.num_points = args.num_points
+    config.update_from_flattened_dict(parse_sets(args.set))
     if args.mesh_splat:
         t0 = time.perf_counter()
         splat = _mesh_splat(orchard_dir)
