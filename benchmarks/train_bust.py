@@ -103,7 +103,7 @@ def main():
     config.init, config.init_num_points = args.init, args.init_num_points
     config.update_from_flattened_dict(parse_sets(args.set))
     config.max_steps = stages[-1]  # the learning-rate schedule spans the whole run
-    print(f"bust at 1/{args.downscale}, cap_max {args.cap_max}, init {args.init}, "
+    print(f"bust at 1/{config.downscale}, cap_max {config.cap_max}, init {config.init}, "
           f"overrides {args.set}, workdir {workdir}")  # fmt: skip
     header = ("steps", "psnr", "ssim", "s/step", "alive", "wall s", "RSS GiB")
     print(" ".join(f"{h:>8}" for h in header))
