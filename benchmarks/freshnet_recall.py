@@ -85,26 +85,59 @@ def label_rows(config, dataset, split: str, images, ious, threshold: float, marg
     return np.asarray(rows, np.float64).reshape(-1, 4)
 
 
+def candidate_rows(images, ious, threshold: float, limit: float) -> np.ndarray:
+    """[L, 2] rows (best IoU of any candidate, best IoU of the candidates scoring at least
+    `threshold`) of the labels inside `limit`, in the order of `label_rows`. images:
+    `train.predict(..., nms=False)`'s (candidates, labels) per sample, ious: their
+    `metrics.pairwise_ious`."""
+    rows = []
+    for (pred, lab), iou in zip(images, ious, strict=True):
+        inside = np.asarray(lab.occlusion) <= limit
+        if not inside.any():
+            continue
+        best = iou.max(axis=0, initial=0.0)
+        scored = np.where((pred.scores >= threshold)[:, None], iou, 0.0).max(axis=0, initial=0.0)
+        rows += list(zip(best[inside], scored[inside], strict=True))
+    return np.asarray(rows, np.float64).reshape(-1, 2)
+
+
+def _occlusion_bins(occlusion, limit: float):
+    """(name, mask) of each occlusion bin 0-20%, 20-50%, 50-70%, 70%-limit (limit included)."""
+    edges = [0.0, 0.2, 0.5, 0.7, limit]
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        upper = occlusion <= hi if hi == limit else occlusion < hi
+        yield f"{lo:.0%}-{hi:.0%}", (occlusion >= lo) & upper
+
+
+def decoding_table(rows, cand, limit: float) -> list[str]:
+    """Lines of, per occlusion bin: labels, recall at IoU 0.5 (rows: `label_rows`), and the
+    share with a candidate at IoU > 0.5 at any score and scoring at least the threshold (cand:
+    `candidate_rows`, the same labels)."""
+    head = ("labels", "recall", "any score", "above threshold")
+    lines = [f"{'occlusion':12s} " + " ".join(f"{h:>15s}" for h in head)]
+    groups = list(_occlusion_bins(rows[:, 0], limit)) + [("all", np.ones(len(rows), bool))]
+    for name, m in groups:
+        shares = [np.mean(x[m] > 0.5) if m.any() else float("nan")
+                  for x in (rows[:, 2], cand[:, 0], cand[:, 1])]  # fmt: skip
+        lines.append(f"{name:12s} {int(m.sum()):15d} " + " ".join(f"{v:15.3f}" for v in shares))
+    return lines
+
+
 def recall_table(rows, limit: float, column: int = 1, groups=COUNT_GROUPS) -> list[str]:
     """Lines of recall at IoU 0.5 per occlusion bin, split by rows[:, column] into `groups`
     (n in brackets): column 1 with COUNT_GROUPS, 3 with TRUNCATION_GROUPS."""
-    edges = [0.0, 0.2, 0.5, 0.7, limit]
     lines = [
         f"{'occlusion':12s} {'labels':>6s} {'recall':>6s}  "
         + "  ".join(f"{h:>12s}" for h, _, _ in groups)
     ]
-    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
-        upper = rows[:, 0] <= hi if hi == limit else rows[:, 0] < hi
-        m = (rows[:, 0] >= lo) & upper
+    for name, m in _occlusion_bins(rows[:, 0], limit):
         cells = []
         for _, a, b in groups:
             q = m & (rows[:, column] >= a) & (rows[:, column] < b)
             rec = np.mean(rows[q, 2] > 0.5) if q.any() else float("nan")
             cells.append(f"{rec:.2f} ({int(q.sum())})".rjust(12))
         rec = np.mean(rows[m, 2] > 0.5) if m.any() else float("nan")
-        lines.append(
-            f"{f'{lo:.0%}-{hi:.0%}':12s} {int(m.sum()):6d} {rec:6.2f}  " + "  ".join(cells)
-        )
+        lines.append(f"{name:12s} {int(m.sum()):6d} {rec:6.2f}  " + "  ".join(cells))
     lines.append(f"{'all':12s} {len(rows):6d} {np.mean(rows[:, 2] > 0.5):6.3f}")
     return lines
 
@@ -144,6 +177,11 @@ def main():
     print("\n".join(recall_table(rows, limit)))
     print("\nby the fraction of the fruit outside the image:")
     print("\n".join(recall_table(rows, limit, 3, TRUNCATION_GROUPS)))
+    candidates = train.predict(members[args.member], config, dataset, args.split, nms=False)
+    cand = candidate_rows(candidates, metrics.pairwise_ious(candidates), threshold, limit)
+    print(f"\nlabels a candidate before NMS ({config.post.pre_nms_topk} a sample) overlaps at "
+          f"IoU > 0.5:")  # fmt: skip
+    print("\n".join(decoding_table(rows, cand, limit)))
     for t in (float(x) for x in args.truncation_limits.split(",")):
         records = metrics.image_records(images, limit, ious=ious, truncation_limit=t)
         m = metrics.evaluate_records(records, threshold)

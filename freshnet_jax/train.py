@@ -164,12 +164,13 @@ def make_train_step(model, optimizer, schedule, loss_config, mesh: Mesh):
     return train_step
 
 
-def make_forward(model, config):
+def make_forward(model, config, nms: bool = True):
     """Jitted (stacked variables [M, ...], batch) -> `postprocess.Detections` [M, B, ...]: the
     first stage's candidates, their boxes refined and rescored where model.refine.enabled, then
-    NMS. With post.flip_test both stages also run on the mirrored batch and their outputs are
-    averaged with it (`postprocess.mean_outputs_with_mirrored`, `mean_refined_with_mirrored`):
-    twice the inference cost."""
+    NMS (D = post.max_detections). With post.flip_test both stages also run on the mirrored
+    batch and their outputs are averaged with it (`postprocess.mean_outputs_with_mirrored`,
+    `mean_refined_with_mirrored`): twice the inference cost. nms=False: the candidates NMS
+    would see (K = post.pre_nms_topk, sorted by score), for analysing what decoding loses."""
 
     flip = bool(config.post.flip_test)
 
@@ -192,6 +193,8 @@ def make_forward(model, config):
 
     def forward(variables, batch):
         cand = jax.vmap(member_candidates, in_axes=(0, None))(variables, batch)
+        if not nms:
+            return cand
         # NMS over members and samples as one batch: the IoU is much slower under vmap.
         m, b = cand.scores.shape[:2]
         flat = jax.tree.map(lambda x: x.reshape((m * b,) + x.shape[2:]), cand)
@@ -247,18 +250,18 @@ _FORWARDS: dict = {}
 
 
 def predict(
-    params, config, dataset: Dataset, split: str
+    params, config, dataset: Dataset, split: str, nms: bool = True
 ) -> list[tuple[metrics.Predictions, object]]:
     """One model's detections on every image of `split`, each paired with its `Labels`.
 
     params: the flax variables of one model ({'params': ...}, e.g. an entry of
-    `train_state.restore_best_variables(workdir)`). -> [(Predictions, Labels)] per image, in
-    the split's file order.
+    `train_state.restore_best_variables(workdir)`). nms=False: the candidates before NMS
+    (`make_forward`). -> [(Predictions, Labels)] per image, in the split's file order.
     """
     mesh = data_mesh()
-    key = json.dumps([config[k].to_dict() for k in ("data", "model", "post")], default=str)
+    key = json.dumps([config[k].to_dict() for k in ("data", "model", "post")] + [nms], default=str)
     if key not in _FORWARDS:  # one compilation for every model of a sweep
-        _FORWARDS[key] = make_forward(FreshNet(config), config)
+        _FORWARDS[key] = make_forward(FreshNet(config), config, nms)
     forward = _FORWARDS[key]
     stacked = _replicate(jax.tree.map(lambda x: np.asarray(x)[None], params), mesh)
     return predict_members(forward, stacked, config, dataset, split, mesh)[0]

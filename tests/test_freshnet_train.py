@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from configs import train_freshnet
-from freshnet_jax import train
+from freshnet_jax import postprocess, train
 from freshnet_jax.geometry import box_truncation, pitch_yaw_from_axis, rotation_from_axis
 from freshnet_jax.train_state import (
     TrainState,
@@ -426,3 +426,9 @@ def test_flip_test_detections_are_mirror_equivariant():
     np.testing.assert_allclose(mirrored.sizes[v], det.sizes[v], rtol=1e-5)
     plain, plain_mirrored = detections(False)
     assert not np.allclose(plain_mirrored.scores, plain.scores, rtol=1e-3)
+    # nms=False gives the candidates NMS sees: suppressing them gives the detections.
+    cand = train.make_forward(FreshNet(c), c, nms=False)(stacked, batch)
+    assert cand.scores.shape[-1] == min(c.post.pre_nms_topk, c.model.sa_centers[0])
+    suppressed = jax.device_get(postprocess.suppress(jax.tree.map(lambda x: x[0], cand), c))
+    for name in ("valid", "scores", "centers", "sizes", "axes"):
+        np.testing.assert_array_equal(getattr(suppressed, name), getattr(plain, name)[0])
