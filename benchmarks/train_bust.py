@@ -101,7 +101,10 @@ def main():
     config.downscale = args.downscale
     config.cap_max = args.cap_max
     config.init, config.init_num_points = args.init, args.init_num_points
-    config.update_from_flattened_dict(parse_sets(args.set))
+    overrides = parse_sets(args.set)
+    if "max_steps" in overrides:  # it would be overwritten below
+        raise SystemExit("error: --set max_steps=...: the last of --steps is the run's length")
+    config.update_from_flattened_dict(overrides)
     config.max_steps = stages[-1]  # the learning-rate schedule spans the whole run
     print(f"bust at 1/{config.downscale}, cap_max {config.cap_max}, init {config.init}, "
           f"overrides {args.set}, workdir {workdir}")  # fmt: skip
