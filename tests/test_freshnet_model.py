@@ -199,6 +199,11 @@ def test_outputs_shapes_finite_unit_axes(fusion):
     np.testing.assert_array_equal(out.locations, batch.points[:, :48, :3])
     p = jax.nn.sigmoid(out.objectness)  # starts near the prior 0.01.
     assert 0.005 < float(p.mean()) < 0.02 and float(p.max()) < 0.1
+    # The objectness head (the one 1-output Dense of the first stage) starts at the prior logit.
+    heads = [m for m in variables["params"].values() if np.shape(m.get("bias", ())) == (1,)]
+    assert len(heads) == 1
+    prior = c.model.prior_prob
+    np.testing.assert_allclose(heads[0]["bias"], [np.log(prior / (1 - prior))], rtol=1e-6)
 
 
 @pytest.mark.slow  # a non-default variant; 54 s of the fast set on a slow hour of this VM
