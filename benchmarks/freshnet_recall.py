@@ -113,6 +113,8 @@ def decoding_table(rows, cand, limit: float) -> list[str]:
     """Lines of, per occlusion bin: labels, recall at IoU 0.5 (rows: `label_rows`), and the
     share with a candidate at IoU > 0.5 at any score and scoring at least the threshold (cand:
     `candidate_rows`, the same labels)."""
+    if len(rows) != len(cand):
+        raise ValueError(f"{len(rows)} label rows but {len(cand)} candidate rows")
     head = ("labels", "recall", "any score", "above threshold")
     lines = [f"{'occlusion':12s} " + " ".join(f"{h:>15s}" for h in head)]
     groups = list(_occlusion_bins(rows[:, 0], limit)) + [("all", np.ones(len(rows), bool))]
@@ -179,8 +181,9 @@ def main():
     print("\n".join(recall_table(rows, limit, 3, TRUNCATION_GROUPS)))
     candidates = train.predict(members[args.member], config, dataset, args.split, nms=False)
     cand = candidate_rows(candidates, metrics.pairwise_ious(candidates), threshold, limit)
-    print(f"\nlabels a candidate before NMS ({config.post.pre_nms_topk} a sample) overlaps at "
-          f"IoU > 0.5:")  # fmt: skip
+    pc = config.post
+    print(f"\nlabels a candidate before NMS (up to {pc.pre_nms_topk} a sample of first-stage "
+          f"score >= {pc.score_threshold:g}) overlaps at IoU > 0.5:")  # fmt: skip
     print("\n".join(decoding_table(rows, cand, limit)))
     for t in (float(x) for x in args.truncation_limits.split(",")):
         records = metrics.image_records(images, limit, ious=ious, truncation_limit=t)

@@ -70,20 +70,24 @@ def test_candidate_rows_and_decoding_table_by_hand():
     # Image 1: three labels (the last over the 85% limit), two candidates scoring 0.9 and 0.4;
     # image 2: no candidate; image 3: only a label over the limit (skipped, as label_rows does).
     images = [
-        (SimpleNamespace(scores=np.array([0.9, 0.4])),
+        (SimpleNamespace(scores=np.array([0.9, 0.4, 0.5])),
          SimpleNamespace(occlusion=np.array([0.1, 0.6, 0.9]))),
         (SimpleNamespace(scores=np.zeros(0)), SimpleNamespace(occlusion=np.array([0.75]))),
         (SimpleNamespace(scores=np.array([0.8])), SimpleNamespace(occlusion=np.array([0.95]))),
     ]  # fmt: skip
-    ious = [np.array([[0.3, 0.0, 0.9], [0.7, 0.6, 0.0]]), np.zeros((0, 1)), np.array([[0.9]])]
+    ious = [
+        np.array([[0.3, 0.0, 0.9], [0.7, 0.6, 0.0], [0.0, 0.55, 0.0]]),
+        np.zeros((0, 1)),
+        np.array([[0.9]]),
+    ]
     cand = candidate_rows(images, ious, 0.5, 0.85)
-    # label 1: best 0.7 (the 0.4 candidate), 0.3 above the threshold; label 2: 0.6 / 0;
-    # image 2's label: nothing at all.
-    np.testing.assert_allclose(cand, [[0.7, 0.3], [0.6, 0.0], [0.0, 0.0]])
-    rows = np.array([[0.1, 4, 0.0, 0.0], [0.6, 2, 0.0, 0.0], [0.75, 1, 0.0, 0.0]])
+    # label 1: best 0.7 (the 0.4 candidate), 0.3 above the threshold; label 2: 0.6 / 0.55 (the
+    # candidate scoring the threshold itself counts); image 2's label: nothing at all.
+    np.testing.assert_allclose(cand, [[0.7, 0.3], [0.6, 0.55], [0.0, 0.0]])
+    rows = np.array([[0.1, 4, 0.0, 0.0], [0.6, 2, 0.8, 0.0], [0.75, 1, 0.0, 0.0]])  # recall 1/3
     lines = decoding_table(rows, cand, 0.85)
     assert lines[1].split() == ["0%-20%", "1", "0.000", "1.000", "0.000"]
     assert lines[2].split()[:2] == ["20%-50%", "0"] and lines[2].split()[2:] == ["nan"] * 3
-    assert lines[3].split() == ["50%-70%", "1", "0.000", "1.000", "0.000"]
+    assert lines[3].split() == ["50%-70%", "1", "1.000", "1.000", "1.000"]
     assert lines[4].split() == ["70%-85%", "1", "0.000", "0.000", "0.000"]
-    assert lines[5].split() == ["all", "3", "0.000", "0.667", "0.000"]
+    assert lines[5].split() == ["all", "3", "0.333", "0.667", "0.333"]

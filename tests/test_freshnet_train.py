@@ -429,6 +429,7 @@ def test_flip_test_detections_are_mirror_equivariant():
     # nms=False gives the candidates NMS sees: suppressing them gives the detections.
     cand = train.make_forward(FreshNet(c), c, nms=False)(stacked, batch)
     assert cand.scores.shape[-1] == min(c.post.pre_nms_topk, c.model.sa_centers[0])
+    assert int(cand.valid.sum()) > int(plain.valid.sum())  # NMS removed some
     suppressed = jax.device_get(postprocess.suppress(jax.tree.map(lambda x: x[0], cand), c))
     for name in ("valid", "scores", "centers", "sizes", "axes"):
         np.testing.assert_array_equal(getattr(suppressed, name), getattr(plain, name)[0])
