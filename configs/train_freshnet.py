@@ -29,6 +29,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         raise ValueError(f"unknown variant {variant!r} (default, smoke, paper)")
     c = default_model_config()  # data, augment, model, loss, post
     c.dataset = ""  # a dataset folder (orchard.dataset layout)
+    # Pretrained image-branch weights (`freshnet_jax.model.save_image_branch`'s msgpack), set
+    # into every member before training; "" trains the image branch from scratch.
+    c.image_weights = ""
     c.seed = 0  # data order; also the default member seed
     c.train_occlusion_limit = 0.95
     c.test_occlusion_limit = 0.85

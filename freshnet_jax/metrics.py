@@ -280,17 +280,22 @@ def _angle_diff_deg(a, b):
     return np.abs(geometry.wrap_degrees(np.degrees(a - b)))
 
 
-def _best_threshold(scores: np.ndarray, tp: np.ndarray, num_labels: int) -> tuple[float, float]:
-    """(threshold, F1) maximising F1 over the score thresholds (the distinct scores)."""
+def _best_threshold(scores: np.ndarray, tp: np.ndarray, num_labels: int) -> dict:
+    """{best_threshold, best_f1, best_precision, best_recall}: the score threshold (one of the
+    distinct scores) maximising F1, and the F1, precision and recall there."""
     if len(scores) == 0:
-        return float("nan"), (0.0 if num_labels else float("nan"))
+        zero = 0.0 if num_labels else float("nan")
+        return dict(best_threshold=float("nan"), best_f1=zero, best_precision=float("nan"),
+                    best_recall=zero)  # fmt: skip
     order = np.argsort(-scores, kind="stable")
     s, cum_tp = scores[order], np.cumsum(tp[order])
     last = np.r_[s[1:] != s[:-1], True]  # the last prediction of each group of equal scores
-    kept = np.arange(1, len(s) + 1)[last]
-    f1 = 2.0 * cum_tp[last] / (kept + num_labels)
+    kept, cum_tp = np.arange(1, len(s) + 1)[last], cum_tp[last]
+    f1 = 2.0 * cum_tp / (kept + num_labels)
     best = int(np.argmax(f1))
-    return float(s[last][best]), float(f1[best])
+    return dict(best_threshold=float(s[last][best]), best_f1=float(f1[best]),
+                best_precision=_ratio(int(cum_tp[best]), int(kept[best])),
+                best_recall=_ratio(int(cum_tp[best]), num_labels))  # fmt: skip
 
 
 def evaluate_records(
@@ -330,7 +335,6 @@ def evaluate_records(
         else geometry.angle_between(np.asarray(constant_axis, np.float64), label_axis)
     )
     calyx = cat("pair_calyx_visible").astype(bool)[pair_keep]
-    best_threshold, best_f1 = _best_threshold(scores, tp, num_labels)
     return {
         "f1": _f1(precision, recall),
         "neutral_f1": _f1(neutral_precision, recall),
@@ -348,8 +352,7 @@ def evaluate_records(
         "num_labels": num_labels,
         "num_predictions": num_pred,
         "score_threshold": t,
-        "best_threshold": best_threshold,
-        "best_f1": best_f1,
+        **_best_threshold(scores, tp, num_labels),
         "per_bin": _per_bin(records, t, cat),
         "per_truncation": _per_truncation(inside_score >= t, cat("inside_truncation")),
     }
@@ -424,7 +427,8 @@ def evaluate(
     (NaN without constant_axis), angle_error_calyx_visible_median_deg, axis_line_error_deg
     (mean angle between the predicted and true axis lines, the calyx's side ignored: what the
     symmetric axis loss 'abs_cos' can learn; at most 90), num_labels,
-    num_predictions, score_threshold, best_threshold and best_f1 (F1 maximised over thresholds),
+    num_predictions, score_threshold, best_threshold (the score maximising F1) and the
+    best_f1, best_precision and best_recall there,
     per_bin (dict of [8] arrays: recall, position_error_mm, angle_error_deg, num_labels; edges
     [9]), per_truncation (recall and num_labels of the inside labels by truncation, [4];
     edges [5]). Pose errors are over the matches to inside labels with score >= threshold;

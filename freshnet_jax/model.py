@@ -605,9 +605,19 @@ def save_image_branch(params, path) -> None:
 def load_image_branch(params, path):
     """params (the 'params' collection) with its 'image_branch' replaced by the weights in
     `path` (written by `save_image_branch`, or converted from any pretrained CNN of the same
-    structure). Raises ValueError when the structure or a shape differs."""
+    structure). Raises FileNotFoundError when there is no such file, and ValueError naming
+    `path` when the model has no image branch, the file is not such weights, or the structure
+    or a shape differs."""
+    if "image_branch" not in params:
+        raise ValueError(f"{path}: the model has no image branch to load these weights into")
     with open(path, "rb") as f:
-        loaded = flax.serialization.msgpack_restore(f.read())
+        data = f.read()
+    try:
+        loaded = flax.serialization.msgpack_restore(data)
+    except Exception as e:  # msgpack raises several types on a file that is not its format
+        raise ValueError(f"{path}: not an image branch weights file (msgpack): {e}") from e
+    if not isinstance(loaded, dict):
+        raise ValueError(f"{path}: not an image branch weights file (no parameter tree)")
     current = flax.core.unfreeze(params["image_branch"])
     if jax.tree_util.tree_structure(loaded) != jax.tree_util.tree_structure(current):
         raise ValueError(f"{path}: image branch parameter tree differs from the model's")

@@ -44,6 +44,7 @@ from freshnet_jax.train_state import (
     make_optimizer,
     sweep_members,
     update_best,
+    with_image_branch,
 )
 from gsplat_jax.progress import MetricsWriter, ProgressBar, to_jsonable, write_json_atomic
 from gsplat_jax.train_state import checkpoint_manager, restore_or_none, save_args
@@ -381,7 +382,10 @@ def train_and_evaluate(
     model = FreshNet(config)
     optimizer, schedule = make_optimizer(config)
     example = next(train_batches(dataset, config, 0))
-    state = _replicate(init_state(model, optimizer, members, example), mesh)
+    state = init_state(model, optimizer, members, example)
+    if config.image_weights:  # a resumed run restores its trained weights over these below
+        state = with_image_branch(state, os.path.expanduser(config.image_weights))
+    state = _replicate(state, mesh)
     manager = checkpoint_manager(os.path.join(workdir, "checkpoints"), config)
     try:
         restored = restore_or_none(manager, state)

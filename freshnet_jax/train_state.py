@@ -17,6 +17,8 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 
+from freshnet_jax.model import load_image_branch
+
 MEMBER_FIELDS = ("train_occlusion_limit", "seed")
 
 
@@ -132,6 +134,21 @@ def init_state(model, optimizer, members: list[dict], example_batch) -> TrainSta
         best_variables=variables, best_metric=jnp.full((m,), -1.0, jnp.float32),
         best_step=jnp.full((m,), -1, jnp.int32), best_threshold=jnp.zeros((m,), jnp.float32),
     )  # fmt: skip
+
+
+def with_image_branch(state: TrainState, path: str) -> TrainState:
+    """`state` with every member's image branch (and its best copy) set to the weights in
+    `path` (`model.save_image_branch`'s msgpack, or a pretrained CNN converted to it).
+
+    Raises ValueError naming `path` when the file's tree or a shape differs from the model's.
+    """
+    one = jax.tree.map(lambda x: x[0], state.variables["params"])
+    loaded = load_image_branch(one, path)["image_branch"]
+    m = state.best_metric.shape[0]
+    params = dict(state.variables["params"])
+    params["image_branch"] = jax.tree.map(lambda x: jnp.broadcast_to(x, (m, *x.shape)), loaded)
+    variables = {**state.variables, "params": params}
+    return dataclasses.replace(state, variables=variables, best_variables=variables)
 
 
 @jax.jit

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from configs import train_freshnet
-from freshnet_jax import postprocess, train
+from freshnet_jax import model, postprocess, train
 from freshnet_jax.geometry import box_truncation, pitch_yaw_from_axis, rotation_from_axis
 from freshnet_jax.train_state import (
     TrainState,
@@ -24,6 +24,7 @@ from freshnet_jax.train_state import (
     restore_best_variables,
     sweep_members,
     update_best,
+    with_image_branch,
 )
 from orchard.dataset import DatasetWriter, Labels, read_dataset
 
@@ -224,6 +225,44 @@ def test_update_best_keeps_each_members_best():
     np.testing.assert_allclose(new.best_metric, [0.7, 0.5])
     np.testing.assert_array_equal(new.best_step, [10, 4])
     np.testing.assert_allclose(new.best_threshold, [0.3, 0.5])
+
+
+def test_with_image_branch_sets_every_member(tmp_path):
+    m = 2
+    variables = {
+        "params": {
+            "image_branch": {"conv": {"kernel": jnp.zeros((m, 2, 3))}},
+            "head": {"bias": jnp.asarray([[1.0], [2.0]])},
+        }
+    }
+    state = TrainState(
+        variables=variables, opt_state=(), key=jax.random.split(jax.random.key(0), m),
+        step=jnp.int32(0), best_variables=variables, best_metric=jnp.full((m,), -1.0),
+        best_step=jnp.full((m,), -1), best_threshold=jnp.zeros((m,)),
+    )  # fmt: skip
+    weights = np.arange(6, dtype=np.float32).reshape(2, 3)
+    model.save_image_branch({"image_branch": {"conv": {"kernel": weights}}}, tmp_path / "w.msgpack")
+    new = with_image_branch(state, str(tmp_path / "w.msgpack"))
+    for v in (new.variables, new.best_variables):
+        np.testing.assert_array_equal(v["params"]["image_branch"]["conv"]["kernel"], [weights] * m)
+        np.testing.assert_array_equal(v["params"]["head"]["bias"], [[1.0], [2.0]])
+    model.save_image_branch(
+        {"image_branch": {"conv": {"kernel": weights.T}}}, tmp_path / "t.msgpack"
+    )
+    with pytest.raises(ValueError, match="t.msgpack"):
+        with_image_branch(state, str(tmp_path / "t.msgpack"))
+    (tmp_path / "junk.msgpack").write_bytes(b"not msgpack at all")
+    with pytest.raises(ValueError, match="junk.msgpack"):
+        with_image_branch(state, str(tmp_path / "junk.msgpack"))
+
+
+def test_image_weights_of_another_model_are_a_clear_error(sphere_dataset, tmp_path):
+    """config.image_weights reaches the state: weights of another shape name their file."""
+    model.save_image_branch({"image_branch": {"conv": {"kernel": np.zeros(3)}}}, tmp_path / "x.npk")
+    c = smoke_config(sphere_dataset, image_weights=str(tmp_path / "x.npk"))
+    with pytest.raises(ValueError, match="x.npk"):
+        train.train_and_evaluate(c, str(tmp_path / "run"))
+    assert not os.path.exists(tmp_path / "run" / "checkpoints")
 
 
 @pytest.mark.slow

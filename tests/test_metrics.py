@@ -117,6 +117,7 @@ def test_hand_case_detection_metrics():
     # F1 at each distinct score: 0.9 -> 2/3, 0.8 -> 1/2, 0.7 -> 2/5, 0.6 -> 1/3, 0.3 -> 4/7.
     assert out["best_threshold"] == 0.9
     assert out["best_f1"] == pytest.approx(2 / 3)
+    assert out["best_precision"] == 1.0 and out["best_recall"] == pytest.approx(1 / 2)
     assert out["score_threshold"] == 0.5
     low = metrics.evaluate([hand_image()], occlusion_limit=0.85, score_threshold=0.3)
     assert low["f1"] == pytest.approx(4 / 7) and low["recall"] == 1.0
@@ -221,7 +222,8 @@ def test_records_aggregate_over_images_and_empty_images():
     assert np.isnan(nothing["f1"]) and nothing["num_labels"] == 0
     missed = metrics.evaluate([(empty_pred, lonely)], occlusion_limit=1.0)
     assert missed["recall"] == 0.0 and np.isnan(missed["precision"])
-    assert missed["best_f1"] == 0.0
+    assert missed["best_f1"] == 0.0 and missed["best_recall"] == 0.0
+    assert np.isnan(missed["best_precision"])
 
 
 def _nan_equal(a, b):
