@@ -1,7 +1,7 @@
 """FreshNet quality targets, training throughput and time to reach the targets.
 
     python -m benchmarks.freshnet --dataset=PATH [--variant=default] [--max-steps=N] \
-        [--batch-size=B] [--workdir=DIR] [--set key=value ...]
+        [--batch-size=B] [--workdir=DIR] [--stop-at-step=S] [--set key=value ...]
 
 Trains configs/train_freshnet.py (training occlusion limit 95%, testing 85%, as the paper) on a
 dataset folder and prints, for the test split (each member's best checkpoint by validation
@@ -17,7 +17,9 @@ truncation (the fraction of the fruit outside the image, `Labels.truncation`), t
 training throughput (samples per second, data loading included, compile and evaluations
 excluded) and, from the validation curve in WORKDIR/metrics.jsonl, the first
 step and wall time at which each target (and all of them) held. Without --dataset it says how
-to build the default synthetic orchard's dataset.
+to build the default synthetic orchard's dataset. --stop-at-step=S ends the run at step S,
+checkpointed in --workdir (the schedule still spans --max-steps): the same command with a
+higher S, or without it, goes on from there, so that a long run can be taken in chunks.
 """
 
 from __future__ import annotations
@@ -102,10 +104,13 @@ def main():
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--workdir", default=None, help="default: a temporary folder")
+    parser.add_argument("--stop-at-step", type=int, default=None, help="needs --workdir")
     parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
     args = parser.parse_args()
     if not args.dataset:
         raise SystemExit(BUILD_HINT)
+    if args.stop_at_step is not None and not args.workdir:
+        parser.error("--stop-at-step needs --workdir (the run goes on from its checkpoints)")
     logging.set_verbosity(logging.WARNING)
     config = train_freshnet.get_config(args.variant)
     config.dataset = args.dataset
@@ -118,8 +123,13 @@ def main():
     print(f"dataset {args.dataset}, variant {args.variant}, {config.max_steps} steps, batch "
           f"{config.data.batch_size}, devices {jax.devices()}, workdir {workdir}")  # fmt: skip
     start = time.perf_counter()
-    result = train_and_evaluate(config, workdir)
+    result = train_and_evaluate(config, workdir, stop_at_step=args.stop_at_step)
     wall = time.perf_counter() - start
+    if not result["members"]:
+        print(f"stopped at step {result['steps']} of {config.max_steps} ({wall:.0f} s), "
+              f"checkpointed in {workdir}: run again with a higher --stop-at-step, or without "
+              "it, to go on")  # fmt: skip
+        return
     multi = len(result["members"]) > 1
     for k, m in enumerate(result["members"]):
         print(
