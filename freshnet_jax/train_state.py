@@ -140,7 +140,8 @@ def with_image_branch(state: TrainState, path: str) -> TrainState:
     """`state` with every member's image branch (and its best copy) set to the weights in
     `path` (`model.save_image_branch`'s msgpack, or a pretrained CNN converted to it).
 
-    Raises ValueError naming `path` when the file's tree or a shape differs from the model's.
+    Raises what `model.load_image_branch` raises: FileNotFoundError, or ValueError naming `path`
+    when it is not such weights or its tree or a shape differs from the model's.
     """
     one = jax.tree.map(lambda x: x[0], state.variables["params"])
     loaded = load_image_branch(one, path)["image_branch"]
