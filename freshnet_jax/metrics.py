@@ -275,27 +275,34 @@ def _median(x):
     return float(np.median(x)) if len(x) else float("nan")
 
 
-def _angle_diff_deg(a, b):
-    """|a - b| in degrees, wrapped into [0, 180]; a, b radians."""
-    return np.abs(geometry.wrap_degrees(np.degrees(a - b)))
+def _best_threshold(scores, tp, tp_any, num_labels: int) -> dict:
+    """The score thresholds (each one of the distinct scores) that maximise F1 and neutral F1.
 
-
-def _best_threshold(scores: np.ndarray, tp: np.ndarray, num_labels: int) -> dict:
-    """{best_threshold, best_f1, best_precision, best_recall}: the score threshold (one of the
-    distinct scores) maximising F1, and the F1, precision and recall there."""
+    scores, tp, tp_any: [D] every prediction's score, whether it matched a label inside the
+    limit, and whether it matched any label (neutral precision); num_labels: the inside labels.
+    -> {best_threshold, best_f1, best_precision, best_recall} (F1's maximum and its precision
+    and recall) and {best_neutral_threshold, best_neutral_f1} (neutral F1's; the higher
+    threshold on ties)."""
     if len(scores) == 0:
         zero = 0.0 if num_labels else float("nan")
         return dict(best_threshold=float("nan"), best_f1=zero, best_precision=float("nan"),
-                    best_recall=zero)  # fmt: skip
+                    best_recall=zero, best_neutral_threshold=float("nan"),
+                    best_neutral_f1=zero)  # fmt: skip
     order = np.argsort(-scores, kind="stable")
-    s, cum_tp = scores[order], np.cumsum(tp[order])
+    s, cum_tp, cum_any = scores[order], np.cumsum(tp[order]), np.cumsum(tp_any[order])
     last = np.r_[s[1:] != s[:-1], True]  # the last prediction of each group of equal scores
-    kept, cum_tp = np.arange(1, len(s) + 1)[last], cum_tp[last]
+    kept, cum_tp, cum_any = np.arange(1, len(s) + 1)[last], cum_tp[last], cum_any[last]
     f1 = 2.0 * cum_tp / (kept + num_labels)
     best = int(np.argmax(f1))
+    precision_any, recall = cum_any / kept, cum_tp / max(num_labels, 1)  # recall 0: no labels
+    total = precision_any + recall
+    neutral = np.where(total > 0, 2.0 * precision_any * recall / np.maximum(total, 1e-300), 0.0)
+    best_neutral = int(np.argmax(neutral))
     return dict(best_threshold=float(s[last][best]), best_f1=float(f1[best]),
                 best_precision=_ratio(int(cum_tp[best]), int(kept[best])),
-                best_recall=_ratio(int(cum_tp[best]), num_labels))  # fmt: skip
+                best_recall=_ratio(int(cum_tp[best]), num_labels),
+                best_neutral_threshold=float(s[last][best_neutral]),
+                best_neutral_f1=float(neutral[best_neutral]))  # fmt: skip
 
 
 def evaluate_records(
@@ -352,7 +359,7 @@ def evaluate_records(
         "num_labels": num_labels,
         "num_predictions": num_pred,
         "score_threshold": t,
-        **_best_threshold(scores, tp, num_labels),
+        **_best_threshold(scores, tp, tp_any, num_labels),
         "per_bin": _per_bin(records, t, cat),
         "per_truncation": _per_truncation(inside_score >= t, cat("inside_truncation")),
     }
@@ -428,7 +435,8 @@ def evaluate(
     (mean angle between the predicted and true axis lines, the calyx's side ignored: what the
     symmetric axis loss 'abs_cos' can learn; at most 90), num_labels,
     num_predictions, score_threshold, best_threshold (the score maximising F1) and the
-    best_f1, best_precision and best_recall there,
+    best_f1, best_precision and best_recall there, best_neutral_threshold (the score maximising
+    neutral F1, the one training tunes) and the best_neutral_f1 there,
     per_bin (dict of [8] arrays: recall, position_error_mm, angle_error_deg, num_labels; edges
     [9]), per_truncation (recall and num_labels of the inside labels by truncation, [4];
     edges [5]). Pose errors are over the matches to inside labels with score >= threshold;

@@ -314,9 +314,10 @@ def evaluate_members(forward, state, config, dataset, split, members, axes, mesh
     """Metrics of every member on `split` at config.test_occlusion_limit (and
     config.test_truncation_limit), one dict each.
 
-    best=False (validation): the current variables, at the score threshold that maximises F1
-    on this split (`metrics` 'best_threshold'; metrics.DEFAULT_SCORE_THRESHOLD while no
-    detection is a true positive). best=True (test): each member's best variables at the
+    best=False (validation): the current variables, at the score threshold that maximises
+    neutral F1, the metric that picks the best checkpoint, on this split (`metrics`
+    'best_neutral_threshold'; metrics.DEFAULT_SCORE_THRESHOLD while no detection is a true
+    positive). best=True (test): each member's best variables at the
     threshold chosen with them on validation (state.best_threshold).
     """
     variables = state.best_variables if best else state.variables
@@ -330,8 +331,8 @@ def evaluate_members(forward, state, config, dataset, split, members, axes, mesh
             threshold = float(state.best_threshold[k])
         else:
             tuned = metrics.evaluate_records(records)
-            threshold = tuned["best_threshold"]
-            if not tuned["best_f1"] > 0:  # no true positive: no threshold to tune
+            threshold = tuned["best_neutral_threshold"]
+            if not tuned["best_neutral_f1"] > 0:  # no true positive: no threshold to tune
                 threshold = metrics.DEFAULT_SCORE_THRESHOLD
         results.append(
             metrics.evaluate_records(records, score_threshold=threshold, constant_axis=axes[k])

@@ -279,6 +279,11 @@ def test_smoke_writes_test_metrics(smoke_run, sphere_dataset):
     assert any("train/loss" in r for r in rows)
     assert any("eval/neutral_f1" in r for r in rows)
     assert all(np.isfinite(r["train/loss"]) for r in rows if "train/loss" in r)
+    # The test runs at the threshold that maximised neutral F1 on validation at the best step.
+    (at_best,) = [r for r in rows if r["step"] == written["best_step"] and "eval/f1" in r]
+    if at_best["eval/best_neutral_f1"] > 0:  # else no true positive: the default threshold
+        assert at_best["eval/score_threshold"] == at_best["eval/best_neutral_threshold"]
+        assert written["score_threshold"] == pytest.approx(at_best["eval/score_threshold"])
     # predict() with the restored best variables reproduces the test evaluation.
     config = smoke_config(sphere_dataset)
     best = restore_best_variables(workdir)

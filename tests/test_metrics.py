@@ -118,6 +118,10 @@ def test_hand_case_detection_metrics():
     assert out["best_threshold"] == 0.9
     assert out["best_f1"] == pytest.approx(2 / 3)
     assert out["best_precision"] == 1.0 and out["best_recall"] == pytest.approx(1 / 2)
+    # Neutral F1 at each (p1 no false positive): 0.9 -> 2/3, 0.8 -> 2/3, 0.7 -> 4/7,
+    # 0.6 -> 1/2, 0.3 -> 3/4: its best threshold is not F1's.
+    assert out["best_neutral_threshold"] == 0.3
+    assert out["best_neutral_f1"] == pytest.approx(3 / 4)
     assert out["score_threshold"] == 0.5
     low = metrics.evaluate([hand_image()], occlusion_limit=0.85, score_threshold=0.3)
     assert low["f1"] == pytest.approx(4 / 7) and low["recall"] == 1.0
@@ -223,6 +227,7 @@ def test_records_aggregate_over_images_and_empty_images():
     missed = metrics.evaluate([(empty_pred, lonely)], occlusion_limit=1.0)
     assert missed["recall"] == 0.0 and np.isnan(missed["precision"])
     assert missed["best_f1"] == 0.0 and missed["best_recall"] == 0.0
+    assert missed["best_neutral_f1"] == 0.0 and np.isnan(missed["best_neutral_threshold"])
     assert np.isnan(missed["best_precision"])
 
 
