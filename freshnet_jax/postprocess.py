@@ -131,27 +131,33 @@ def _mean(x, y, vector: bool = False):
     return (x + (y * MIRROR if vector else y)) / 2
 
 
-def _mean_axis(x, y):
-    """The unit mean direction of x and y, y mirrored back first."""
-    return geometry.unit(x + y * MIRROR)
+def _mean_axis(x, y, symmetric: bool = False):
+    """The unit mean direction of x and y [..., 3], y mirrored back first. symmetric: the axes'
+    signs carry nothing (loss.axis_loss 'abs_cos'), so y is turned to x's side before the sum;
+    otherwise two opposite guesses would sum to a direction far from both."""
+    y = y * MIRROR
+    if symmetric:
+        y = jnp.where(jnp.sum(x * y, -1, keepdims=True) < 0, -y, y)
+    return geometry.unit(x + y)
 
 
-def mean_outputs_with_mirrored(a, b):
+def mean_outputs_with_mirrored(a, b, symmetric: bool = False):
     """The flip test's first stage: `a` the model.Outputs of a batch, `b` those of its mirror
     image (`data.mirror_batch`; location q of one is the mirror image of location q of the
     other), mirrored back and averaged: objectness logits, centre offsets and log sizes by
-    their mean, axes by their normalised sum; a's locations and validity. Exactly
-    mirror-equivariant: swapping the two inputs gives the mirror image."""
+    their mean, axes by their normalised sum (`_mean_axis`; symmetric for 'abs_cos'); a's
+    locations and validity. Exactly mirror-equivariant: swapping the two inputs gives the
+    mirror image (up to the axes' signs when symmetric)."""
     return dataclasses.replace(
         a,
         objectness=_mean(a.objectness, b.objectness),
         center_offset=_mean(a.center_offset, b.center_offset, True),
         log_size=_mean(a.log_size, b.log_size),
-        axis=_mean_axis(a.axis, b.axis),
+        axis=_mean_axis(a.axis, b.axis, symmetric),
     )
 
 
-def mean_refined_with_mirrored(a, b):
+def mean_refined_with_mirrored(a, b, symmetric: bool = False):
     """The flip test's refiner: `a` the model.Refined at proposals of a batch, `b` the refiner's
     at the mirrored proposals of its mirror image, mirrored back and averaged as
     `mean_outputs_with_mirrored` (centres, calyces, log sizes, quality and visibility logits by
@@ -160,7 +166,7 @@ def mean_refined_with_mirrored(a, b):
         a,
         centers=_mean(a.centers, b.centers, True),
         log_size=_mean(a.log_size, b.log_size),
-        axis=_mean_axis(a.axis, b.axis),
+        axis=_mean_axis(a.axis, b.axis, symmetric),
         quality=_mean(a.quality, b.quality),
     )
     if a.calyx is None:

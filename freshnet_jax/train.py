@@ -174,20 +174,23 @@ def make_forward(model, config, nms: bool = True):
     would see (K = post.pre_nms_topk, sorted by score), for analysing what decoding loses."""
 
     flip = bool(config.post.flip_test)
+    symmetric = config.loss.axis_loss == "abs_cos"  # the flip's axes averaged sign-blind
 
     def member_candidates(v, batch):
         mirrored = data.mirror_batch(batch) if flip else None
         outputs = model.apply(v, batch, train=False)
         if flip:
             outputs = postprocess.mean_outputs_with_mirrored(
-                outputs, model.apply(v, mirrored, train=False)
+                outputs, model.apply(v, mirrored, train=False), symmetric
             )
         cand = postprocess.candidates(outputs, config)
         if config.model.refine.enabled:
             refined = refine(config, v["params"], batch, cand.centers)
             if flip:
                 refined = postprocess.mean_refined_with_mirrored(
-                    refined, refine(config, v["params"], mirrored, cand.centers * data.MIRROR)
+                    refined,
+                    refine(config, v["params"], mirrored, cand.centers * data.MIRROR),
+                    symmetric,
                 )
             cand = postprocess.with_refined(cand, refined, config.post.refine_score_weight)
         return cand

@@ -1,11 +1,14 @@
 """Tests of freshnet_jax.postprocess: greedy 3D NMS against a slow numpy reference, decoding."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from freshnet_jax import geometry, postprocess
+from freshnet_jax.data import MIRROR
 from freshnet_jax.model import Outputs, Refined, default_model_config
 
 
@@ -162,3 +165,33 @@ def test_with_refined_rescores_and_resorts():
     out = postprocess.with_refined(cand, refined, 0.0)
     np.testing.assert_allclose(out.scores[0, :2], [0.8, 0.5], rtol=1e-6)
     np.testing.assert_allclose(out.centers[0, :, 2], [1, 2, 3])
+
+
+def test_flip_mean_of_axes_symmetric_for_abs_cos():
+    """Two opposite guesses of a fruit's axis: 'cos' averages them to the normalised sum (the
+    side is uncertain), 'abs_cos' (axis signs carry nothing) to the line they share."""
+    n = 4
+    a_axis = np.tile([1.0, 0.0, 0.0], (1, n, 1))
+    other = np.array([-0.98, 0.2, 0.0]) / np.hypot(0.98, 0.2)  # nearly the opposite of a's
+    outputs = Outputs(
+        locations=jnp.zeros((1, n, 3)), location_valid=jnp.ones((1, n), bool),
+        objectness=jnp.zeros((1, n)), center_offset=jnp.zeros((1, n, 3)),
+        log_size=jnp.zeros((1, n, 3)), axis=jnp.asarray(a_axis),
+    )  # fmt: skip
+    mirrored = dataclasses.replace(outputs, axis=jnp.asarray(np.tile(other * MIRROR, (1, n, 1))))
+    plain = postprocess.mean_outputs_with_mirrored(outputs, mirrored)
+    expected = (a_axis[0, 0] + other) / np.linalg.norm(a_axis[0, 0] + other)
+    np.testing.assert_allclose(plain.axis[0], np.tile(expected, (n, 1)), atol=1e-6)
+    assert geometry.angle_between(np.asarray(plain.axis[0, 0]), a_axis[0, 0]) > 80.0
+    sym = postprocess.mean_outputs_with_mirrored(outputs, mirrored, symmetric=True)
+    line = (a_axis[0, 0] - other) / np.linalg.norm(a_axis[0, 0] - other)
+    np.testing.assert_allclose(sym.axis[0], np.tile(line, (n, 1)), atol=1e-6)
+    assert geometry.angle_between(np.asarray(sym.axis[0, 0]), a_axis[0, 0]) < 6.0
+    # The refiner's axes average the same way.
+    refined = Refined(
+        centers=jnp.zeros((1, n, 3)), log_size=jnp.zeros((1, n, 3)),
+        axis=outputs.axis, quality=jnp.zeros((1, n)),
+    )  # fmt: skip
+    refined_m = dataclasses.replace(refined, axis=mirrored.axis)
+    out = postprocess.mean_refined_with_mirrored(refined, refined_m, symmetric=True)
+    np.testing.assert_allclose(out.axis, sym.axis, atol=1e-6)
