@@ -67,7 +67,7 @@ class Batch:
       gt_occlusion: [B, M] occlusion rate in [0, 1].
       gt_valid: [B, M] bool, a label is present.
       gt_calyx_visible: [B, M] bool.
-      gt_calyx: [B, M] x 3 calyx points, camera frame (`calyx_points`).
+      gt_calyx: [B, M, 3] calyx points, camera frame (`calyx_points`).
       neighbors: tuple over levels l = 1..L of [B, N_l, k_l] int32: the k_l nearest valid
         points of level l - 1 (level 0 = all P points) to each level-l centre, nearest first.
         Level-l centres are the first N_l points (points are in random order, valid first).
@@ -175,8 +175,10 @@ def calyx_points(center, axis, size, calyx_uv, K) -> np.ndarray:
     """Camera-frame calyx points [L, 3] of labels (center [L, 3], unit axis [L, 3], size
     [L, 3], calyx_uv [L, 2] pixel, pixel centres at +0.5; K [3, 3]): the point c + t a of each
     fruit's axis line nearest the ray through its calyx pixel (the calyx lies on both), t
-    clipped to [0, size[:, 0]]. Where the ray is within 10 degrees of the line's direction (the
-    calyx faces the camera or away; its pixel then hardly depends on t) t = size[:, 0] / 2."""
+    clipped to [0, size[:, 0] / 2], the centre to the box's end (the box is symmetric about
+    the centre, its half extent along the axis the fruit's farthest point). Where the ray is
+    within 10 degrees of the line's direction (the calyx faces the camera or away; its pixel
+    then hardly depends on t) t = size[:, 0] / 2."""
     c, a = np.asarray(center, np.float64), np.asarray(axis, np.float64)
     uv = np.asarray(calyx_uv, np.float64).reshape(-1, 2)
     ray = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(K).T
@@ -185,7 +187,7 @@ def calyx_points(center, axis, size, calyx_uv, K) -> np.ndarray:
     denom = 1.0 - b**2
     t = (b * np.sum(ray * c, 1) - np.sum(a * c, 1)) / np.maximum(denom, 1e-12)
     extent = np.asarray(size, np.float64).reshape(-1, 3)[:, 0]
-    t = np.where(denom > np.sin(np.radians(10.0)) ** 2, np.clip(t, 0.0, extent), extent / 2)
+    t = np.where(denom > np.sin(np.radians(10.0)) ** 2, np.clip(t, 0.0, extent / 2), extent / 2)
     return c + t[:, None] * a
 
 

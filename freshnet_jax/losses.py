@@ -88,9 +88,9 @@ def _take(x, idx):
 
 
 def refine_proposals(batch, key, config):
-    """[B, R, 3] training proposals of the refiner: the first R = model.refine.max_proposals
-    label centres plus N(0, proposal_noise_m) per coordinate (padding slots included; the loss
-    masks them)."""
+    """[B, R, 3] training proposals of the refiner: the first R = min(model.refine.max_proposals,
+    M) label centres plus N(0, proposal_noise_m) per coordinate (padding slots included: the
+    box and axis losses mask them; the quality loss takes them as boxes on no fruit)."""
     rc = config.model.refine
     centers = batch.gt_center[:, : rc.max_proposals]
     return centers + rc.proposal_noise_m * jax.random.normal(key, centers.shape)

@@ -7,12 +7,12 @@ objectness, the box (centre offset, log size) and the fruit axis as a unit 3-vec
 first axis points from the centre to the calyx; roll about it is not predicted).
 
 Point branch: PointNet++-style set abstraction, three levels (k-NN grouping with a radius mask,
-a shared layer, max pooling, an MLP per centre), then feature propagation (3-NN inverse distance
-interpolation) back to the first level, whose centres are the detection locations (TR3D's
-single assignment level), or with a third layer back to every sampled point
+a shared layer, max pooling, an MLP per centre), then feature propagation (3-NN inverse
+squared distance interpolation) back to the first level, whose centres are the detection
+locations (TR3D's single assignment level), or with a third layer back to every sampled point
 (`data.detection_level`; with `post.candidate_cell_m` so that many locations on one fruit
-do not fill the candidates). Level-l centres are the first N_l points of the randomly ordered cloud
-(random sampling as in RandLA-Net, not farthest-point sampling) and the neighbour indices come
+do not fill the candidates). Level-l centres are the first N_l points of the randomly ordered
+cloud (random sampling as in RandLA-Net, not farthest-point sampling) and the neighbour indices come
 with the batch (`data.neighborhoods`, exact k-NN by a k-d tree in the loader, cached with the
 sample): on the 2-core CPU, in-graph FPS (1024 of 8192 points) took 0.9 s and brute-force k-NN
 1.1 s per batch of 8, more than the whole training step now costs. A dense voxel 3D-conv
@@ -622,8 +622,8 @@ def load_image_branch(params, path):
     if jax.tree_util.tree_structure(loaded) != jax.tree_util.tree_structure(current):
         raise ValueError(f"{path}: image branch parameter tree differs from the model's")
     for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(current), strict=True):
-        if a.shape != b.shape:
-            raise ValueError(f"{path}: image branch shape {a.shape} != model's {b.shape}")
+        if not isinstance(a, np.ndarray) or a.shape != b.shape:
+            raise ValueError(f"{path}: image branch shape {np.shape(a)} != model's {b.shape}")
     out = dict(flax.core.unfreeze(params))
     out["image_branch"] = jax.tree_util.tree_map(jnp.asarray, loaded)
     return out

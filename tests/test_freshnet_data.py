@@ -131,6 +131,10 @@ def test_calyx_points_recover_the_calyx_from_its_pixel():
     behind = (center[0] - 0.03 * axis[0]) @ K.T
     got = data.calyx_points(center[:1], axis[:1], size[:1], behind[None, :2] / behind[2], K)
     np.testing.assert_allclose(got, center[:1], atol=1e-12)
+    # One past the box's end (6 cm out on a box 8 cm long) clips to the end, inside the box.
+    beyond = (center[0] + 0.06 * axis[0]) @ K.T
+    got = data.calyx_points(center[:1], axis[:1], size[:1], beyond[None, :2] / beyond[2], K)
+    np.testing.assert_allclose(got, center[:1] + 0.04 * axis[:1], atol=1e-12)
 
 
 def bilinear(image, uv):

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -254,6 +255,11 @@ def test_with_image_branch_sets_every_member(tmp_path):
     (tmp_path / "junk.msgpack").write_bytes(b"not msgpack at all")
     with pytest.raises(ValueError, match="junk.msgpack"):
         with_image_branch(state, str(tmp_path / "junk.msgpack"))
+    # The model's tree with a number where an array belongs.
+    scalar = flax.serialization.msgpack_serialize({"conv": {"kernel": 1}})
+    (tmp_path / "scalar.msgpack").write_bytes(scalar)
+    with pytest.raises(ValueError, match="scalar.msgpack"):
+        with_image_branch(state, str(tmp_path / "scalar.msgpack"))
 
 
 def test_image_weights_of_another_model_are_a_clear_error(sphere_dataset, tmp_path):
