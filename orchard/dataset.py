@@ -218,6 +218,18 @@ def _matrix(value, shape, where: str) -> np.ndarray:
     return m
 
 
+def _intrinsics(value, where: str) -> np.ndarray:
+    """K [3, 3] of a pinhole camera (fx, fy > 0, K[1, 0] = 0, last row 0 0 1), else a
+    ValueError naming `where`: a singular K would fail far from the file, in a back-projection."""
+    K = _matrix(value, (3, 3), where)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0 and np.array_equal(K[2], [0, 0, 1])):
+        raise ValueError(
+            f"{where}: not a pinhole intrinsic matrix (fx, fy > 0, K[1][0] = 0, last row "
+            f"0 0 1), got {K.tolist()}"
+        )
+    return K
+
+
 def _png_header(path: pathlib.Path) -> tuple[int, int, int, int]:
     """(width, height, bit depth, colour type) from a PNG's IHDR chunk, without decoding."""
     try:
@@ -353,7 +365,7 @@ class DatasetWriter:
     def _finish(self, sample: Sample, labels: Labels) -> Sample:
         where = f"{self.path}: sample {sample.id!r}"
         _check_labels(labels, where)
-        _matrix(sample.K, (3, 3), where + " K")
+        _intrinsics(sample.K, where + " K")
         _matrix(sample.cam_from_world, (4, 4), where + " cam_from_world")
         (self._tmp / sample.labels_file).write_text(json.dumps(labels.to_json()))
         self._ids.add(sample.id)
@@ -514,7 +526,7 @@ def _parse_sample(line: str, where: str, splits) -> Sample:
         raise ValueError(f"{where}: missing field(s) {missing}")
     if d["split"] not in splits:
         raise ValueError(f"{where}: split {d['split']!r} not in dataset.json splits {splits}")
-    d["K"] = _matrix(d["K"], (3, 3), where + " K")
+    d["K"] = _intrinsics(d["K"], where + " K")
     d["cam_from_world"] = _matrix(d["cam_from_world"], (4, 4), where + " cam_from_world")
     d.update(id=str(d["id"]), tree=int(d["tree"]), width=int(d["width"]), height=int(d["height"]))
     return Sample(**{k: d[k] for k in SAMPLE_FIELDS}, origin=str(d.get("origin", "")))

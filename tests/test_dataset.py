@@ -153,6 +153,8 @@ def test_writer_rejects_bad_samples(tmp_path):
             w.add("y", "train", 1, "original", rgb, depth, K, pose, cut)
         with pytest.raises(ValueError, match="cam_from_world"):
             w.add("y", "train", 1, "original", rgb, depth, K, pose[:3], Labels.empty())
+        with pytest.raises(ValueError, match="'y' K: not a pinhole intrinsic matrix"):
+            w.add("y", "train", 1, "original", rgb, depth, K * 0, pose, Labels.empty())
     assert [s.id for s in read_dataset(tmp_path / "ds").samples] == ["x"]
 
 
@@ -216,10 +218,18 @@ def _drop_field(line, key):
     return json.dumps(d)
 
 
+def _set_field(line, key, value):
+    return json.dumps({**json.loads(line), key: value})
+
+
 def test_read_errors_name_the_file(ds_path):
     good = (ds_path / "samples.jsonl").read_text()
     _rewrite_line(ds_path, 2, lambda line: line.replace('"split": "test"', '"split": "dev"'))
     with pytest.raises(ValueError, match="samples.jsonl:3: split 'dev' not in"):
+        read_dataset(ds_path)
+    (ds_path / "samples.jsonl").write_text(good)
+    _rewrite_line(ds_path, 0, lambda line: _set_field(line, "K", [[0, 0, 1]] * 3))
+    with pytest.raises(ValueError, match="samples.jsonl:1 K: not a pinhole intrinsic matrix"):
         read_dataset(ds_path)
     (ds_path / "samples.jsonl").write_text(good)
     (ds_path / "images/a1.png").unlink()
