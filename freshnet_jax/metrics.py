@@ -294,9 +294,8 @@ def _best_threshold(scores, tp, tp_any, num_labels: int) -> dict:
     kept, cum_tp, cum_any = np.arange(1, len(s) + 1)[last], cum_tp[last], cum_any[last]
     f1 = 2.0 * cum_tp / (kept + num_labels)
     best = int(np.argmax(f1))
-    precision_any, recall = cum_any / kept, cum_tp / max(num_labels, 1)  # recall 0: no labels
-    total = precision_any + recall
-    neutral = np.where(total > 0, 2.0 * precision_any * recall / np.maximum(total, 1e-300), 0.0)
+    # 2 P R / (P + R) with P = cum_any / kept, R = cum_tp / L; 0 where both are 0.
+    neutral = 2.0 * cum_any * cum_tp / np.maximum(cum_any * num_labels + cum_tp * kept, 1)
     best_neutral = int(np.argmax(neutral))
     return dict(best_threshold=float(s[last][best]), best_f1=float(f1[best]),
                 best_precision=_ratio(int(cum_tp[best]), int(kept[best])),
