@@ -44,7 +44,7 @@ def select(members: list[dict], config) -> list[list[dict]]:
     return chunks(members, int(config.members_per_run))
 
 
-def train_config(config, dataset_path, chunk: list[dict], max_labels_limit=None):
+def train_config(config, dataset_path, chunk: list[dict]):
     """The freshnet training config of one chunk."""
     cfg = ml_collections.ConfigDict(config.train.to_dict())
     cfg.dataset = str(dataset_path)

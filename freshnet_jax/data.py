@@ -6,7 +6,9 @@ points, image and labels together, `collate` stacks samples into a `Batch` and `
 iterates over a split. Camera frame: OpenCV (x right, y down, z forward), metres; pixel centres
 at +0.5.
 
-Ground truth carries ALL labels of a sample (up to `config.data.max_labels`): the training
+Ground truth carries ALL labels of a sample, up to `config.data.max_labels` (beyond it the most
+occluded are dropped and train as background; `labels_over_cap` counts them, and
+training warns when there are any; evaluation always reads every label). The training
 occlusion limit is applied in the loss as a mask, gt_valid & (gt_occlusion <= limit), so that
 several models with different limits can share one batch. `config.data.max_occlusion` is the
 occlusion limit applied when reading (1.0 keeps every label).
@@ -216,6 +218,16 @@ def _pad_labels(labels, max_labels: int, K) -> dict:
     calyx = calyx_points(labels.center, labels.axis, labels.size, labels.calyx_uv, K)
     out["gt_calyx"][:n] = calyx.reshape(-1, 3)[order]
     return out
+
+
+def labels_over_cap(dataset, split: str, config) -> tuple[int, int]:
+    """(samples, labels): how many samples of `split` have more labels (read at
+    config.data.max_occlusion) than config.data.max_labels, and how many labels `_pad_labels`
+    drops from them in all. Dropped labels train as background."""
+    limit = 1.0 if config.data.max_occlusion is None else config.data.max_occlusion
+    counts = [np.sum(dataset.occlusion(s) <= limit) for s in dataset.split(split)]
+    over = [int(n) - config.data.max_labels for n in counts if n > config.data.max_labels]
+    return len(over), sum(over)
 
 
 def _source(rgb, depth, K, size) -> dict:

@@ -381,6 +381,12 @@ def train_and_evaluate(
                  {s: len(dataset.split(s)) for s in dataset.info["splits"]}, num, members,
                  mesh.devices.size)  # fmt: skip
     axes = [constant_axis(dataset, m["train_occlusion_limit"]) for m in members]
+    crowded, dropped = data.labels_over_cap(dataset, "train", config)
+    if crowded:
+        logging.warning("%s: %d train samples have more than data.max_labels=%d labels; their "
+                        "%d most occluded extra labels train as background (raise "
+                        "--config.data.max_labels to keep them)", dataset.path, crowded,
+                        config.data.max_labels, dropped)  # fmt: skip
     limits = _replicate(np.asarray([m["train_occlusion_limit"] for m in members], np.float32), mesh)
 
     model = FreshNet(config)

@@ -324,6 +324,26 @@ def test_load_sample_and_batches(tmp_path):
     np.testing.assert_array_equal(again[1].points, got[1].points)
 
 
+def test_labels_over_cap_counts_what_pad_labels_drops(tmp_path):
+    """max_labels=3: a train sample with 5 labels read (one more is over max_occlusion) loses 2,
+    the least occluded 3 kept; one with 3 loses none; each split is counted on its own."""
+    specs = [
+        ("a", "train", 1, [0.5, 0.1, 0.7, 0.3, 0.2, 0.95]),
+        ("b", "train", 1, [0.1, 0.2, 0.3]),
+        ("c", "val", 3, [0.1] * 6),
+    ]
+    write_tiny(tmp_path / "ds", specs)
+    ds = read_dataset(tmp_path / "ds")
+    c = small_config()
+    c.data.max_occlusion = 0.9
+    assert data.labels_over_cap(ds, "train", c) == (1, 2)
+    s = data.load_sample(ds, ds.sample("a"), c)
+    np.testing.assert_allclose(s["gt_occlusion"], [0.1, 0.2, 0.3])
+    c.data.max_occlusion = None
+    assert data.labels_over_cap(ds, "train", c) == (1, 3)
+    assert data.labels_over_cap(ds, "val", c) == (1, 3)
+
+
 def test_sample_cache_keeps_to_its_budget(tmp_path):
     specs = [(f"s{i}", "train", 1, [0.1]) for i in range(6)]
     write_tiny(tmp_path / "ds", specs)
