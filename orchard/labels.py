@@ -182,7 +182,8 @@ def prepare_fruits(
 
 
 def in_frustum(fruits: Fruits, camera: Camera, near: float) -> np.ndarray:
-    """[F] bool: the fruit's bounding sphere (doubled, conservatively) may reach the image."""
+    """[F] bool: the fruit's bounding sphere, doubled (room for its Gaussians' footprints), may
+    reach the image (`occlusion.sphere_image_bounds`)."""
     pose = np.asarray(camera.cam_from_world, np.float64)
     K = np.asarray(camera.K, np.float64)
     c = fruits.boxes.centers @ pose[:3, :3].T + pose[:3, 3]
@@ -190,10 +191,9 @@ def in_frustum(fruits: Fruits, camera: Camera, near: float) -> np.ndarray:
     z = c[:, 2]
     ahead = z + r > near
     close = z - r <= near  # straddles the near plane: keep, the silhouette decides
-    zs = np.maximum(z - r, near)
-    u, v = K[0, 0] * c[:, 0] / zs + K[0, 2], K[1, 1] * c[:, 1] / zs + K[1, 2]
-    ru, rv = K[0, 0] * r / zs, K[1, 1] * r / zs
-    overlaps = (u + ru >= 0) & (u - ru <= camera.width) & (v + rv >= 0) & (v - rv <= camera.height)
+    zs = np.where(close, z + 2 * r + 1.0, z)  # placeholders for `close`, decided above
+    u, v, su, sv = occlusion.sphere_image_bounds(np.stack([c[:, 0], c[:, 1], zs], -1), r, K)
+    overlaps = (u + su >= 0) & (u - su <= camera.width) & (v + sv >= 0) & (v - sv <= camera.height)
     return ahead & (close | overlaps)
 
 

@@ -449,18 +449,29 @@ def ellipsoid_silhouettes(boxes, camera: Camera, config) -> list:
     ]
 
 
+def sphere_image_bounds(centers, radii, K):
+    """Pixel bounds of spheres wholly in front of the camera (z - r > 0).
+
+    centers: [..., 3] camera frame; radii: [...]; K [3, 3]. -> (u, v, su, sv), each [...]:
+    every point of a sphere projects inside (u +- su, v +- sv), (u, v) its centre's projection.
+    For a point p = c + d, |d| <= r: |p_x / p_z - x / z| = |z d_x - x d_z| / (z (z + d_z))
+    <= r (z + |x|) / (z (z - r)), the same for y.
+    """
+    c, r = np.asarray(centers, np.float64), np.asarray(radii, np.float64)
+    x, y, z = c[..., 0], c[..., 1], c[..., 2]
+    su = K[0, 0] * r * (z + np.abs(x)) / (z * (z - r))
+    sv = K[1, 1] * r * (z + np.abs(y)) / (z * (z - r))
+    return K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2], su, sv
+
+
 def _ellipsoid_one(center, rotation, semi, K, width: int, height: int, near: float):
     """One ellipsoid (camera-frame center [3], rotation [3, 3], semi-axes [3]) -> Silhouette."""
     r = float(semi.max())
     x, y, z = center
     if z + r <= near or r <= 0:
         return None
-    if z - r > near:
-        # Every point p of the bounding sphere has |p_x / p_z - x / z| <= r (z + |x|) /
-        # (z (z - r)): a crop that holds its whole image.
-        su = K[0, 0] * r * (z + abs(x)) / (z * (z - r))
-        sv = K[1, 1] * r * (z + abs(y)) / (z * (z - r))
-        u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
+    if z - r > near:  # a crop that holds the bounding sphere's whole image
+        u, v, su, sv = sphere_image_bounds(center, r, K)
         x0, x1 = max(int(np.floor(u - su)), 0), min(int(np.ceil(u + su)) + 1, width)
         y0, y1 = max(int(np.floor(v - sv)), 0), min(int(np.ceil(v + sv)) + 1, height)
     else:  # straddles the near plane: the whole image

@@ -127,6 +127,42 @@ def test_world_boxes_come_from_fruit_box_once_per_fruit():
     assert fruits.gaussians is None and fruits.owner is None
 
 
+def test_in_frustum_keeps_every_fruit_whose_sphere_reaches_the_image():
+    """Spheres scattered about the image's edges, wholly in front of the near plane: each one
+    any point of whose doubled sphere projects inside the image is kept (a slow reference of
+    100,000 surface points), and those far outside are not. The old bound, (x - r) / (z - r),
+    culled a fruit at camera (0.783, 0, 1.0) whose silhouette shows 92 pixels of 600 x 400."""
+    rng = np.random.default_rng(3)
+    f = 24 / 35.9 * 600
+    cam = Camera(K=np.array([[f, 0, 300.0], [0, f, 200.0], [0, 0, 1]]), cam_from_world=np.eye(4),
+                 width=600, height=400)  # fmt: skip
+    z = rng.uniform(0.3, 3.0, 300)
+    edge = rng.uniform(0.5, 2.0, 300) * np.where(rng.uniform(size=300) < 0.5, 1.0, -1.0)
+    x, y = edge * 300 / f * z, rng.uniform(-200, 200, 300) / f * z
+    swap = rng.uniform(size=300) < 0.5  # half near the top or bottom edge instead
+    x, y = (
+        np.where(swap, rng.uniform(-300, 300, 300) / f * z, x),
+        np.where(swap, edge * 200 / f * z, y),
+    )
+    centers = np.stack([np.append(x, 0.783), np.append(y, 0.0), np.append(z, 1.0)], -1)
+    r = 0.04
+    clouds = [fs.cloud(i, c, r, 50, [0, 0, -1.0]) for i, c in enumerate(centers)]
+    boxes = [(c, np.full(3, 2 * r), np.eye(3), np.array([0, 0, -1.0])) for c in centers]
+    fruits = labels.prepare_fruits(clouds, None, boxes)
+    got = labels.in_frustum(fruits, cam, near=0.05)
+    d = rng.normal(size=(100_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    reach = []
+    for c, rad in zip(centers, fruits.radius, strict=True):
+        p = c + 2 * rad * d
+        u, v = f * p[:, 0] / p[:, 2] + 300, f * p[:, 1] / p[:, 2] + 200
+        reach.append(np.any((u >= 0) & (u <= 600) & (v >= 0) & (v <= 400)))
+    reach = np.asarray(reach)
+    assert reach[-1] and got[-1]
+    assert np.all(got[reach])  # conservative: nothing that reaches the image is culled
+    assert np.count_nonzero(~got) >= 0.75 * np.count_nonzero(~reach)  # and not too loose
+
+
 def test_bad_input_is_refused_with_the_fruits_id():
     good = fs.cloud(4, CENTER_W, RADIUS, 100, AXIS_W)
     bad = FruitCloud(5, 0, np.zeros((10, 2)), np.zeros(3))
