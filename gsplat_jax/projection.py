@@ -15,7 +15,9 @@ import jax
 import jax.numpy as jnp
 
 ALPHA_THRESHOLD = 1.0 / 255.0
-MAX_EXTENT_SIGMAS = 3.0
+# gsplat's cap (`extend = 3.33f`). It never binds for opacities <= 1, where the opacity-aware
+# extent sqrt(2 ln(255 o)) <= 3.329, so the cut-off drops exactly the contributions under 1/255.
+MAX_EXTENT_SIGMAS = 3.33
 
 
 @jax.tree_util.register_dataclass
@@ -28,8 +30,8 @@ class Projected:
       conics: [N, 3] upper triangle (a, b, c) of the inverse 2D covariance.
       depths: [N] camera-frame z of the centres.
       opacities: [N] opacities used for compositing (times the antialiasing compensation).
-      extents: [N] cut-off in standard deviations: min(3, sqrt(2 ln(255 opacity))); a pixel
-        beyond it is not touched by the Gaussian.
+      extents: [N] cut-off in standard deviations: min(3.33, sqrt(2 ln(255 opacity))), where
+        alpha falls to 1/255; a pixel beyond it is not touched by the Gaussian.
       radii: [N, 2] int32 half-widths in pixels of the axis-aligned box around the cut-off
         ellipse; 0 for culled Gaussians.
       valid: [N] bool, radii > 0.

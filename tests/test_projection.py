@@ -44,7 +44,7 @@ def _project(means, scales, opacities, quats=None, viewmat=EYE, **kwargs):
 
 
 def _extent(opacity):
-    return min(3.0, math.sqrt(2.0 * math.log(255.0 * opacity)))
+    return min(3.33, math.sqrt(2.0 * math.log(255.0 * opacity)))  # gsplat: extend = 3.33f
 
 
 # ------------------------------------------------------------------------- rotations
@@ -99,10 +99,10 @@ def test_on_axis_isotropic_gaussian(opacity):
     np.testing.assert_allclose(p.covars2d[0], [a, 0.0, c], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(p.conics[0], [1 / a, 0.0, 1 / c], rtol=1e-5, atol=1e-6)
     extent = _extent(opacity)
-    assert extent == (3.0 if opacity == 0.9 else pytest.approx(1.8051, abs=1e-4))
+    assert extent == pytest.approx(3.2972 if opacity == 0.9 else 1.8051, abs=1e-4)
     np.testing.assert_allclose(p.extents[0], extent, rtol=1e-5)
     expected_radii = [math.ceil(extent * math.sqrt(a)), math.ceil(extent * math.sqrt(c))]
-    assert expected_radii == ([8, 10] if opacity == 0.9 else [5, 6])
+    assert expected_radii == ([9, 11] if opacity == 0.9 else [5, 6])
     np.testing.assert_array_equal(p.radii[0], expected_radii)
     assert bool(p.valid[0])
     np.testing.assert_allclose(p.opacities[0], opacity)
