@@ -262,7 +262,8 @@ def image_labels(fruits: Fruits, camera: Camera, scene: occlusion.SceneDepth, co
 
 def _point_boxes(points_cam, fruit, n: int, K, camera: Camera, near: float = 1e-6):
     """[n, 4] boxes (x0, y0, x1, y1) of the pixels the fruits' points fall in (pixel edges, end
-    exclusive), clipped to the image; nan for a fruit without a point in front of the camera.
+    exclusive), clipped to the image; nan for a fruit without a point in front of the camera
+    or whose points all fall outside the image (the silhouette's box stands in).
     points_cam [P, 3] camera frame, fruit [P] their fruit index in [0, n)."""
     front = points_cam[:, 2] > near
     p, fruit = points_cam[front], fruit[front]
@@ -274,7 +275,8 @@ def _point_boxes(points_cam, fruit, n: int, K, camera: Camera, near: float = 1e-
     np.maximum.at(hi, fruit, np.stack([u, v], -1) + 1)
     size = np.asarray([camera.width, camera.height], np.float64)
     box = np.concatenate([np.clip(lo, 0, size), np.clip(hi, 0, size)], -1)
-    return np.where(np.isfinite(lo[:, :1]), box, np.nan)
+    inside = (box[:, 2] > box[:, 0]) & (box[:, 3] > box[:, 1])  # false too where lo is inf
+    return np.where(inside[:, None], box, np.nan)
 
 
 def calyx_pixels(calyx_world, pose, K, camera, depth, config):

@@ -163,6 +163,29 @@ def test_in_frustum_keeps_every_fruit_whose_sphere_reaches_the_image():
     assert np.count_nonzero(~got) >= 0.75 * np.count_nonzero(~reach)  # and not too loose
 
 
+def test_fruit_whose_points_all_fall_outside_takes_its_silhouettes_box():
+    """A cloud that covers only the far side of a fruit hanging over the right edge: no point
+    projects inside the image, but the box's ellipsoid shows. bbox2d is the silhouette's
+    box, not the zero-width box of the points clipped to the border."""
+    cam = Camera(K=np.array([[500.0, 0, 300], [0, 500, 200], [0, 0, 1]]),
+                 cam_from_world=np.eye(4), width=600, height=400)  # fmt: skip
+    center = np.array([0.62, 0.0, 1.0])  # its centre projects to u = 610
+    d = np.random.default_rng(0).normal(size=(2000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = center + 0.04 * d[d[:, 0] > 0.3]
+    cloud = FruitCloud(1, 0, pts, pts[np.argmax(pts[:, 0])])
+    box = (center, np.full(3, 0.08), np.eye(3), np.array([1.0, 0, 0]))
+    fruits = labels.prepare_fruits([cloud], None, [box])
+    scene = occlusion.SceneDepth(np.full((400, 600), np.inf), None)
+    lab = labels.image_labels(fruits, cam, scene, occlusion.default_config())
+    assert len(lab) == 1 and lab.fruit_px[0] > 100
+    x0, y0, x1, y1 = lab.bbox2d[0]
+    # The sphere's left tangent: u = 300 + 500 tan(atan(0.62) - asin(0.04 / |c|)) = 586.94, so
+    # the first pixel whose centre is inside is 587.
+    assert x0 == 587 and x1 == 600
+    assert 180 <= y0 < 185 and 215 < y1 <= 220
+
+
 def test_bad_input_is_refused_with_the_fruits_id():
     good = fs.cloud(4, CENTER_W, RADIUS, 100, AXIS_W)
     bad = FruitCloud(5, 0, np.zeros((10, 2)), np.zeros(3))
