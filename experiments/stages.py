@@ -13,12 +13,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import time
 from collections.abc import Callable
 
 from absl import logging
+
+from gsplat_jax.io import atomic
 
 MARKER = "STAGE.json"
 
@@ -90,10 +91,8 @@ def run_stage(
         seconds=round(seconds, 2),
         summary=summary or {},
     )
-    tmp = partial / f".{MARKER}.tmp"
-    tmp.write_text(json.dumps(doc, indent=1, sort_keys=True, default=list) + "\n")
-    os.replace(tmp, partial / MARKER)
-    os.rename(partial, final)
+    atomic.write_json(partial / MARKER, doc, indent=1, sort_keys=True, default=list)
+    atomic.replace_folder(partial, final)  # a final folder without MARKER is replaced
     logging.info("stage %s: done in %.1f s", name, seconds)
     return stage
 

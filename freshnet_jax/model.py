@@ -50,6 +50,7 @@ import numpy as np
 from freshnet_jax import postprocess
 from freshnet_jax.data import detection_level
 from freshnet_jax.geometry import unit
+from gsplat_jax.io import atomic
 
 
 def default_model_config() -> ml_collections.ConfigDict:
@@ -591,15 +592,10 @@ class FreshNet(nn.Module):
 
 def save_image_branch(params, path) -> None:
     """Writes params['image_branch'] (msgpack, atomically) for later `load_image_branch`."""
-    import os
-
     data = flax.serialization.msgpack_serialize(
         jax.tree_util.tree_map(np.asarray, flax.core.unfreeze(params["image_branch"]))
     )
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    atomic.write_bytes(path, data)
 
 
 def load_image_branch(params, path):

@@ -46,7 +46,8 @@ from freshnet_jax.train_state import (
     update_best,
     with_image_branch,
 )
-from gsplat_jax.progress import MetricsWriter, ProgressBar, to_jsonable, write_json_atomic
+from gsplat_jax.io import atomic
+from gsplat_jax.progress import MetricsWriter, ProgressBar, to_jsonable
 from gsplat_jax.train_state import checkpoint_manager, restore_or_none, save_args
 from orchard.dataset import Dataset, read_dataset
 
@@ -350,10 +351,10 @@ def _write_test_metrics(folder: str, members: list[dict]) -> None:
     if len(members) > 1:
         for k, r in enumerate(members):
             os.makedirs(os.path.join(folder, f"member_{k}"), exist_ok=True)
-            write_json_atomic(os.path.join(folder, f"member_{k}", "test_metrics.json"), r)
-    write_json_atomic(
-        os.path.join(folder, "test_metrics.json"), members[0] if len(members) == 1 else members
-    )
+            path = os.path.join(folder, f"member_{k}", "test_metrics.json")
+            atomic.write_json(path, r, indent=2, sort_keys=True)
+    doc = members[0] if len(members) == 1 else members
+    atomic.write_json(os.path.join(folder, "test_metrics.json"), doc, indent=2, sort_keys=True)
 
 
 def train_and_evaluate(

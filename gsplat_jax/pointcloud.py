@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import uuid
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +29,7 @@ from gsplat_jax import rendering
 from gsplat_jax import sh as sh_lib
 from gsplat_jax.camera import Camera
 from gsplat_jax.gaussians import Gaussians
-from gsplat_jax.io import ply
+from gsplat_jax.io import atomic, ply
 
 WEIGHTINGS = ("area", "volume")
 
@@ -266,18 +265,13 @@ def write_point_cloud(path, cloud: PointCloud, write_ids: bool = True) -> None:
     """Writes the cloud as a binary PLY (x y z float, red green blue uchar; CloudCompare and
     MeshLab open it) and, if write_ids, its Gaussian ids as int64 to `ids_path(path)`; both
     atomically."""
+    target = ids_path(path)
+    if os.path.exists(target):  # a stale sidecar would be read as this cloud's ids
+        os.remove(target)
     ply.write_points_ply(path, cloud.points, cloud.colors)
     if write_ids:
-        target = ids_path(path)
-        tmp = f"{target}.{uuid.uuid4().hex}.tmp"
-        try:
-            with open(tmp, "xb") as f:
-                np.save(f, np.asarray(cloud.gaussian_ids, np.int64))
-            os.replace(tmp, target)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        with atomic.writing(target) as tmp, open(tmp, "xb") as f:
+            np.save(f, np.asarray(cloud.gaussian_ids, np.int64))
 
 
 def read_point_cloud(path) -> PointCloud:

@@ -10,6 +10,8 @@ import time
 
 import numpy as np
 
+from gsplat_jax.io import atomic
+
 
 class ProgressBar:
     """`[#####.....] 120/1000 key=value ... s/step` on stderr, redrawn at most 4x a second;
@@ -64,11 +66,20 @@ class MetricsWriter:
         if not self.enabled or not os.path.exists(self.path):
             return
         with open(self.path) as f:
-            rows = [line for line in f if line.strip() and json.loads(line)["step"] <= step]
-        tmp = f"{self.path}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            f.writelines(rows)
-        os.replace(tmp, self.path)
+            lines = f.readlines()
+        rows = []
+        for i, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                row_step = json.loads(line)["step"]
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                if i == len(lines) - 1 and not line.endswith("\n"):
+                    break  # torn by a run killed while writing it
+                raise ValueError(f"{self.path}: line {i + 1} is no metrics row ({e!r})") from e
+            if row_step <= step:
+                rows.append(line if line.endswith("\n") else line + "\n")
+        atomic.write_text(self.path, "".join(rows))
 
     def write(self, step: int, **metrics) -> None:
         if not self.enabled:
@@ -95,12 +106,3 @@ def to_jsonable(obj):
     if hasattr(obj, "__array__"):
         return np.asarray(obj).tolist()
     return obj
-
-
-def write_json_atomic(path: str, obj) -> None:
-    """Writes JSON to a temporary file beside `path`, then renames it over `path`."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)

@@ -34,13 +34,14 @@ from gsplat_jax.gaussians import Gaussians, from_points
 from gsplat_jax.io import (
     SceneData,
     SceneError,
+    atomic,
     load_colmap,
     load_images,
     load_transforms,
     scene_extent,
 )
 from gsplat_jax.io.ply import write_ply
-from gsplat_jax.progress import MetricsWriter, ProgressBar, write_json_atomic
+from gsplat_jax.progress import MetricsWriter, ProgressBar
 from gsplat_jax.rendering import rasterization, round_up_capacity
 from gsplat_jax.strategy import mcmc
 from gsplat_jax.train_eval import evaluate
@@ -327,5 +328,7 @@ def train_and_evaluate(
     result.update(num_gaussians=int(jnp.sum(state.alive)), steps=int(state.step),
                   seconds_per_step=seconds_per_step)  # fmt: skip
     write_ply(os.path.join(workdir, "splat.ply"), gaussians)
-    write_json_atomic(os.path.join(workdir, "eval", "metrics.json"), result)
+    atomic.write_json(
+        os.path.join(workdir, "eval", "metrics.json"), result, indent=2, sort_keys=True
+    )
     return result

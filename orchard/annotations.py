@@ -19,6 +19,7 @@ add fields.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -30,7 +31,7 @@ import uuid
 import numpy as np
 
 from gsplat_jax import pointcloud
-from gsplat_jax.io import ply
+from gsplat_jax.io import atomic, ply
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
@@ -99,12 +100,6 @@ def validate_fruit(f: FruitAnnotation, atol: float = 1e-6) -> None:
         raise ValueError(f"fruit {f.id}: size must be positive: {f.size}")
 
 
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _floats(a) -> list:
     return np.round(np.asarray(a, np.float64), 9).tolist()
 
@@ -128,30 +123,53 @@ def write_annotations(path, fruits: list[FruitAnnotation]) -> None:
         row.update(f.extra)
         rows.append(row)
     doc = dict(version=FORMAT_VERSION, frame="world", units="m", fruits=rows)
-    _atomic_write_text(pathlib.Path(path), json.dumps(doc, indent=1) + "\n")
+    atomic.write_json(path, doc, indent=1)
+
+
+def _read_doc(path, what: str) -> dict:
+    """The JSON document of `what` at `path` (FORMAT_VERSION), or a ValueError naming it."""
+    try:
+        doc = json.loads(pathlib.Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not a JSON file ({e})") from e
+    version = doc.get("version") if isinstance(doc, dict) else None
+    if version != FORMAT_VERSION:
+        raise ValueError(f"{path}: unsupported {what} version {version}")
+    return doc
+
+
+@contextlib.contextmanager
+def _naming(path, where: str = ""):
+    """Re-raises a bad row's KeyError, TypeError or ValueError as a ValueError naming `path`."""
+    try:
+        yield
+    except (KeyError, TypeError, ValueError) as e:
+        what = str(e) if type(e) is ValueError else f"{type(e).__name__} {e}"
+        raise ValueError(f"{path}: {where}{what}") from e
 
 
 def read_annotations(path) -> list[FruitAnnotation]:
     """Reads and validates annotations.json."""
-    doc = json.loads(pathlib.Path(path).read_text())
-    if doc.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: unsupported annotations version {doc.get('version')}")
+    doc = _read_doc(path, "annotations")
     known = {"id", "tree", "center", "axis", "calyx", "size", "rotation", "mesh"}
     out = []
-    for row in doc["fruits"]:
-        f = FruitAnnotation(
-            id=int(row["id"]),
-            tree=int(row["tree"]),
-            center=np.asarray(row["center"], np.float64),
-            axis=np.asarray(row["axis"], np.float64),
-            calyx=np.asarray(row["calyx"], np.float64),
-            size=np.asarray(row["size"], np.float64),
-            rotation=np.asarray(row["rotation"], np.float64),
-            mesh=row.get("mesh"),
-            extra={k: v for k, v in row.items() if k not in known},
-        )
-        validate_fruit(f, atol=1e-5)
-        out.append(f)
+    with _naming(path):
+        for i, row in enumerate(doc["fruits"]):
+            with _naming(path, f"fruit row {i}: "):
+                f = FruitAnnotation(
+                    id=int(row["id"]),
+                    tree=int(row["tree"]),
+                    center=np.asarray(row["center"], np.float64),
+                    axis=np.asarray(row["axis"], np.float64),
+                    calyx=np.asarray(row["calyx"], np.float64),
+                    size=np.asarray(row["size"], np.float64),
+                    rotation=np.asarray(row["rotation"], np.float64),
+                    mesh=row.get("mesh"),
+                    extra={k: v for k, v in row.items() if k not in known},
+                )
+            with _naming(path):
+                validate_fruit(f, atol=1e-5)
+            out.append(f)
     return out
 
 
@@ -172,24 +190,26 @@ def write_trees(path, trees: list[TreeBox]) -> None:
             )
         )
     doc = dict(version=FORMAT_VERSION, frame="world", units="m", trees=rows, splits=splits)
-    _atomic_write_text(pathlib.Path(path), json.dumps(doc, indent=1) + "\n")
+    atomic.write_json(path, doc, indent=1)
 
 
 def read_trees(path) -> list[TreeBox]:
-    """Reads trees.json."""
-    doc = json.loads(pathlib.Path(path).read_text())
-    if doc.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: unsupported trees version {doc.get('version')}")
-    return [
-        TreeBox(
-            id=int(r["id"]),
-            center=np.asarray(r["center"], np.float64),
-            size=np.asarray(r["size"], np.float64),
-            rotation=np.asarray(r["rotation"], np.float64),
-            split=r["split"],
-        )
-        for r in doc["trees"]
-    ]
+    """Reads trees.json (every tree's split one of SPLITS)."""
+    doc = _read_doc(path, "trees")
+    out = []
+    with _naming(path):
+        for i, r in enumerate(doc["trees"]):
+            with _naming(path, f"tree row {i}: "):
+                out.append(TreeBox(
+                    id=int(r["id"]),
+                    center=np.asarray(r["center"], np.float64).reshape(3),
+                    size=np.asarray(r["size"], np.float64).reshape(3),
+                    rotation=np.asarray(r["rotation"], np.float64).reshape(3, 3),
+                    split=r["split"],
+                ))  # fmt: skip
+                if r["split"] not in SPLITS:
+                    raise ValueError(f"tree {r['id']}: unknown split {r['split']!r}, not {SPLITS}")
+    return out
 
 
 def points_in_box(points: np.ndarray, box: TreeBox) -> np.ndarray:
@@ -313,13 +333,7 @@ def write_fruit_clouds(dirpath, clouds: list[FruitCloud], trees: list[TreeBox] |
                              gaussian_ids=ids_rel))  # fmt: skip
         doc = dict(version=FORMAT_VERSION, frame="world", units="m", fruits=rows)
         (tmp / ANNOTATIONS3D).write_text(json.dumps(doc, indent=1) + "\n")
-        if target.exists():
-            old = target.parent / f".{target.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-            os.rename(target, old)
-            os.rename(tmp, target)
-            shutil.rmtree(old)
-        else:
-            os.rename(tmp, target)
+        atomic.replace_folder(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -332,28 +346,29 @@ def read_fruit_clouds(dirpath, trees: list[TreeBox] | None = None,
     index = root / ANNOTATIONS3D
     if not index.exists():
         raise ValueError(f"{root}: no {ANNOTATIONS3D} (not a 3D annotation folder)")
-    doc = json.loads(index.read_text())
-    if doc.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{index}: unsupported annotations3d version {doc.get('version')}")
+    doc = _read_doc(index, "annotations3d")
     clouds, files = [], {}
-    for row in doc.get("fruits", []):
-        path = root / row["points"]
+    for i, row in enumerate(doc.get("fruits", [])):
+        with _naming(index, f"fruit row {i}: "):
+            path = root / row["points"]
+            fruit_id, tree = int(row["id"]), int(row["tree"])
+            calyx = np.asarray(row["calyx"], np.float64)
         if not path.exists():
-            raise ValueError(f"{index}: fruit {row['id']}: missing point file {path}")
+            raise ValueError(f"{index}: fruit {fruit_id}: missing point file {path}")
         cloud = pointcloud.read_point_cloud(path)
         if len(cloud) != row.get("num_points", len(cloud)):
-            raise ValueError(f"{path}: fruit {row['id']}: {len(cloud)} points, the index says "
+            raise ValueError(f"{path}: fruit {fruit_id}: {len(cloud)} points, the index says "
                              f"{row['num_points']}")  # fmt: skip
         ids = row.get("gaussian_ids")
         if ids is not None and not (root / ids).exists():
-            raise ValueError(f"{index}: fruit {row['id']}: missing Gaussian id file {root / ids}")
-        files[int(row["id"])] = str(path)
+            raise ValueError(f"{index}: fruit {fruit_id}: missing Gaussian id file {root / ids}")
+        files[fruit_id] = str(path)
         clouds.append(
             FruitCloud(
-                id=int(row["id"]),
-                tree=int(row["tree"]),
+                id=fruit_id,
+                tree=tree,
                 points=cloud.points,
-                calyx=np.asarray(row["calyx"], np.float64),
+                calyx=calyx,
                 colors=cloud.colors if row.get("colors", True) else None,
                 gaussian_ids=cloud.gaussian_ids if ids is not None else None,
             )

@@ -33,9 +33,9 @@ from absl import logging
 
 from gsplat_jax import pointcloud, rendering
 from gsplat_jax.camera import Camera
-from gsplat_jax.io import colmap, ply
+from gsplat_jax.io import atomic, colmap, ply
 from gsplat_jax.io import scene as scene_io
-from gsplat_jax.progress import ProgressBar, write_json_atomic
+from gsplat_jax.progress import ProgressBar
 from orchard import annotations as ann
 from orchard import annotator, dataset_stats, labels, masking, occlusion, tree_splats, views
 from orchard.dataset import DatasetWriter, read_dataset
@@ -335,5 +335,5 @@ def build_datasets(config, out) -> dict:
             )
             summary[source] = stats["total"]
     summary["timings"] = {k: round(v, 2) for k, v in timings.items()}
-    write_json_atomic(str(out / "build.json"), summary)
+    atomic.write_json(out / "build.json", summary, indent=2, sort_keys=True)
     return summary

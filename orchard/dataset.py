@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from freshnet_jax.geometry import box_truncation
+from gsplat_jax.io import atomic
 
 LABEL_FIELDS = (
     "fruit_id",
@@ -330,18 +331,7 @@ class DatasetWriter:
         info["num_samples"] = {s: sum(x.split == s for x in self._samples) for s in info["splits"]}
         info["num_labels"] = dict(self._num_labels)
         (tmp / "dataset.json").write_text(json.dumps(info, indent=1, default=_json_default) + "\n")
-        if not self.path.exists():
-            os.rename(tmp, self.path)
-            return
-        old = pathlib.Path(tempfile.mkdtemp(prefix=f".{self.path.name}.old-", dir=self.path.parent))
-        os.rename(self.path, old / "dataset")
-        try:
-            os.rename(tmp, self.path)
-        except BaseException:
-            os.rename(old / "dataset", self.path)
-            os.rmdir(old)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
+        atomic.replace_folder(tmp, self.path)
 
     def _begin(self, sample_id: str, split: str, tree: int, source: str) -> pathlib.Path:
         if self._tmp is None:

@@ -12,12 +12,11 @@ binned by 10 degrees; occlusion in [0, 1], binned by 0.05.
 
 from __future__ import annotations
 
-import json
-import os
 import pathlib
 
 import numpy as np
 
+from gsplat_jax.io import atomic
 from orchard.dataset import Dataset, read_dataset
 
 PITCH_EDGES_DEG = np.linspace(-90.0, 90.0, 19)
@@ -134,9 +133,8 @@ def dataset_statistics(
 
 
 def _save(fig, path: pathlib.Path) -> None:
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    fig.savefig(tmp, format="png", dpi=100)
-    os.replace(tmp, path)
+    with atomic.writing(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
 
 
 def _plot(stats: dict, collected: dict, outdir: pathlib.Path) -> list[str]:
@@ -203,7 +201,5 @@ def write_statistics(
     outdir.mkdir(parents=True, exist_ok=True)
     stats, collected = _statistics(dataset, max_occlusion, num_annotations)
     stats["figures"] = _plot(stats, collected, outdir)
-    tmp = outdir / f"stats.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(stats, indent=1) + "\n")
-    os.replace(tmp, outdir / "stats.json")
+    atomic.write_json(outdir / "stats.json", stats, indent=1)
     return stats

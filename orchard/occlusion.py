@@ -57,9 +57,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import os
-import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -69,6 +66,7 @@ import numpy as np
 from gsplat_jax import binning, rendering, sh
 from gsplat_jax.camera import Camera, camera_center, crop_intrinsics
 from gsplat_jax.gaussians import Gaussians
+from gsplat_jax.io import atomic
 from orchard import colour_refine
 
 METHODS = ("paper", "ours")
@@ -85,7 +83,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.alpha_threshold = 0.5  # 'ours', 'gaussians': silhouette of the fruit-alone render
     # 'ours': 'depth' (15 mm test) or 'share' (weight in the full render; 'gaussians' only)
     c.visibility = "depth"
-    c.min_share = 0.5  # 'ours', 'share': visible where w_full >= min_share * alpha_alone
+    # 'ours', 'share': visible where w_full >= min_share * alpha_alone. The full render carries
+    # the owners' weight-mean index only, so a pixel where Gaussians of two fruits blend
+    # matches neither and reads occluded for both (a known bias of this variant).
+    c.min_share = 0.5
     c.neighbour_radius_m = 0.003  # 'ours', clouds without gaussian_ids
     # 'ours': of those Gaussians, a fruit's own are centred within this factor of its radius
     # (median distance of its points from its centre) of its centre (orchard.labels).
@@ -602,10 +603,7 @@ def occlusion_report(estimates, truths, unoccluded_below: float = 0.02) -> dict:
 
 def write_report(path, reports: dict) -> None:
     """Writes {method: occlusion_report(...)} as JSON, atomically."""
-    path = pathlib.Path(path)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(reports, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic.write_json(path, reports, indent=1)
 
 
 def write_scatter(path, results: dict) -> None:
@@ -628,8 +626,8 @@ def write_scatter(path, results: dict) -> None:
         ax.set_ylabel("estimated occlusion (%)")
         ax.set_title(f"{name}: mae {r['mae']:.1f}, bias {r['bias']:+.1f} (n={r['n_labels']})")
     fig.tight_layout()
-    path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic.writing(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=110)
+    finally:
+        plt.close(fig)

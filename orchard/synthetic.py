@@ -38,6 +38,7 @@ import cv2
 import ml_collections
 import numpy as np
 
+from gsplat_jax.io import atomic
 from orchard import annotations as ann
 from orchard import synthetic_capture as capture
 from orchard import synthetic_render as sr
@@ -102,7 +103,7 @@ def make_orchard(config, workdir) -> dict:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-        _swap_into_place(tmp, workdir)
+        atomic.replace_folder(tmp, workdir)
         logging.info("orchard: wrote %s", workdir)
     info = json.loads((workdir / MARKER).read_text())
     if config.run_sfm:
@@ -110,16 +111,6 @@ def make_orchard(config, workdir) -> dict:
 
         info["sfm"] = synthetic_sfm.ensure_sfm(workdir, config)
     return info
-
-
-def _swap_into_place(tmp: pathlib.Path, workdir: pathlib.Path) -> None:
-    if workdir.exists():
-        old = workdir.parent / f".{workdir.name}.old-{os.getpid()}"
-        os.rename(workdir, old)
-        os.rename(tmp, workdir)
-        shutil.rmtree(old)
-    else:
-        os.rename(tmp, workdir)
 
 
 def _clean_stale(workdir: pathlib.Path) -> None:

@@ -16,6 +16,8 @@ import shutil
 
 import numpy as np
 
+from gsplat_jax.io import atomic
+
 
 def umeyama(src: np.ndarray, dst: np.ndarray):
     """Similarity (scale s, rotation R [3, 3], translation t [3]) minimising
@@ -160,9 +162,7 @@ def ensure_sfm(workdir, config) -> dict:
     report = run_sfm(workdir / "images", tmp, workdir / "sparse" / "0", config.sfm, config.seed)
     report["settings"] = settings
     (tmp / "report.json").write_text(json.dumps(report, indent=1) + "\n")
-    if final.exists():
-        shutil.rmtree(final)
-    os.rename(tmp, final)
+    atomic.replace_folder(tmp, final)
     logging.info(
         "orchard: SfM %s", json.dumps({k: v for k, v in report.items() if k != "settings"})
     )

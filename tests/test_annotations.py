@@ -53,6 +53,37 @@ def test_validation(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+def test_reading_bad_files_names_the_file_and_row(tmp_path):
+    path = tmp_path / "annotations.json"
+    ann.write_annotations(path, [_fruit(0), _fruit(3)])
+    doc = json.loads(path.read_text())
+    doc["fruits"][1]["rotation"] = np.eye(3)[[1, 0, 2]].tolist()  # a reflection
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"annotations.json: fruit 3: rotation is not a rotation"):
+        ann.read_annotations(path)
+    del doc["fruits"][1]["center"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"annotations.json: fruit row 1: KeyError 'center'"):
+        ann.read_annotations(path)
+    path.write_text('{"version": 1, "fruits": [')
+    with pytest.raises(ValueError, match=r"annotations.json: not a JSON file"):
+        ann.read_annotations(path)
+    path.write_text("[]")
+    with pytest.raises(ValueError, match=r"annotations.json: unsupported annotations version"):
+        ann.read_annotations(path)
+    trees = tmp_path / "trees.json"
+    ann.write_trees(trees, [ann.TreeBox(4, np.zeros(3), np.ones(3), np.eye(3), "train")])
+    doc = json.loads(trees.read_text())
+    doc["trees"][0]["split"] = "tset"
+    trees.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"trees.json: tree row 0: tree 4: unknown split 'tset'"):
+        ann.read_trees(trees)
+    doc["trees"][0].update(split="train", center=[0.0, 1.0])
+    trees.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"trees.json: tree row 0: cannot reshape"):
+        ann.read_trees(trees)
+
+
 # --- 3D annotations (FruitCloud folders), tree assignment, import, fruit boxes -------------
 
 

@@ -80,6 +80,11 @@ def test_cloud_file_round_trip(tmp_path):
     np.save(tmp_path / "cloud.gaussian_ids.npy", np.zeros(5, np.int64))
     with pytest.raises(ValueError, match="do not match"):
         pointcloud.read_point_cloud(path)
+    # Written again without ids, the cloud loses the old sidecar: it is no longer its ids.
+    pointcloud.write_point_cloud(path, cloud)
+    pointcloud.write_point_cloud(path, cloud, write_ids=False)
+    assert (pointcloud.read_point_cloud(path).gaussian_ids == -1).all()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cloud.ply", "plain.ply"]
 
 
 def test_crops_in_an_oriented_box():

@@ -8,7 +8,6 @@ as a PNG to `path`. Imported lazily by report.py, so the tables work without mat
 from __future__ import annotations
 
 import io
-import os
 import pathlib
 from collections.abc import Mapping, Sequence
 
@@ -21,6 +20,7 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from freshnet_jax.geometry import pitch_yaw_from_axis  # noqa: E402
+from gsplat_jax.io import atomic  # noqa: E402
 
 DPI = 80
 KIND_COLORS = {"original": "tab:blue", "rendered": "tab:orange", "mixed": "tab:green"}
@@ -32,9 +32,7 @@ def _save(fig, path) -> pathlib.Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)
     plt.close(fig)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
+    atomic.write_bytes(path, buf.getvalue())
     return path
 
 

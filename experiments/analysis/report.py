@@ -13,7 +13,6 @@ import csv
 import io
 import json
 import math
-import os
 import pathlib
 import re
 from collections.abc import Mapping, Sequence
@@ -32,15 +31,14 @@ from experiments.analysis.sweep_rows import (
     occlusion_table,
     pct,
 )
+from gsplat_jax.io import atomic
 
 SECTION_ORDER = ("occlusion", "dataset_size")
 
 
 def _atomic_write_text(path: pathlib.Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic.write_text(path, text)
 
 
 def _write_csv(path: pathlib.Path, rows: Sequence[Mapping]) -> None:

@@ -7,18 +7,18 @@ red higher-order coefficients, then green, then blue, so M = 3 (K - 1) for K SH 
 
 The reader is a small numpy PLY parser (ascii, binary_little_endian and binary_big_endian; any
 scalar property type; extra properties and elements ignored); the writers write
-binary_little_endian float32 atomically (temporary file in the same folder, then os.replace).
+binary_little_endian float32 atomically (`gsplat_jax.io.atomic`).
 """
 
 from __future__ import annotations
 
 import os
-import uuid
 
 import jax.numpy as jnp
 import numpy as np
 
 from gsplat_jax.gaussians import Gaussians, pad
+from gsplat_jax.io import atomic
 
 _TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -160,19 +160,10 @@ def _columns(path, vertices: np.ndarray, names: list[str]) -> np.ndarray:
 
 def _atomic_write(path, header: list[str], data: np.ndarray) -> None:
     """Writes header lines + binary rows to a temporary file beside `path`, then renames it."""
-    path = os.fspath(path)
-    folder, base = os.path.split(path)
-    tmp = os.path.join(folder, f".{base}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(tmp, "xb") as f:
-            lines = ["ply", "format binary_little_endian 1.0", *header, "end_header"]
-            f.write(("\n".join(lines) + "\n").encode("ascii"))
-            f.write(data.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    lines = ["ply", "format binary_little_endian 1.0", *header, "end_header"]
+    with atomic.writing(path) as tmp, open(tmp, "xb") as f:
+        f.write(("\n".join(lines) + "\n").encode("ascii"))
+        f.write(data.tobytes())
 
 
 def write_ply(path, gaussians: Gaussians, only_alive: bool = True) -> None:
