@@ -166,6 +166,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         distance_jitter_m=0.15,
         position_jitter_m=0.05,
         heights_m=(1.0, 2.0),
+        # The view's elevation at each height: > 0 looks up (world z up; the orbit views'
+        # `views` pitch is the other way round, > 0 looking down at the tree).
         pitch_deg=(8.0, -12.0),
         # Yaw (from facing the row) and pitch swing smoothly along each loop, so that
         # neighbouring photos overlap: yaw = yaw_swing sin(2 pi c f), pitch = pitch_deg[level] +

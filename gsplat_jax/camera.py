@@ -74,6 +74,8 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0), xnp=np):
     z = target - eye
     z = z / xnp.linalg.norm(z)
     x = xnp.cross(z, up)
+    if xnp is np and np.linalg.norm(x) < 1e-6:
+        raise ValueError(f"look_at: the view direction {z} is parallel to up {up}; pass another up")
     x = x / xnp.linalg.norm(x)
     y = xnp.cross(z, x)
     rot = xnp.stack([x, y, z], axis=0)  # rows: camera axes in world coordinates

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pathlib
 
 import cv2
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ import numpy as np
 
 from gsplat_jax import losses
 from gsplat_jax.gaussians import Gaussians
-from gsplat_jax.io import SceneData, load_images
+from gsplat_jax.io import SceneData, atomic, load_images
 from gsplat_jax.rendering import rasterization
 
 
@@ -22,11 +23,10 @@ def depth_to_png16(depth: np.ndarray) -> np.ndarray:
 
 def _write_png(path: str, image: np.ndarray) -> None:
     """Writes an RGB uint8 (or uint16 single-channel) PNG atomically."""
-    tmp = f"{path}.tmp.png"
     out = image[..., ::-1] if image.ndim == 3 else image
-    if not cv2.imwrite(tmp, np.ascontiguousarray(out)):
-        raise OSError(f"could not write {path}")
-    os.replace(tmp, path)
+    with atomic.writing(path, suffix=".png") as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(out)):
+            raise OSError(f"could not write {path}")
 
 
 def render_view(gaussians: Gaussians, K, cam_from_world, width: int, height: int, config):
@@ -41,9 +41,16 @@ def render_view(gaussians: Gaussians, K, cam_from_world, width: int, height: int
     return np.asarray(jnp.clip(out[..., :3], 0.0, 1.0)), np.asarray(depth)
 
 
+def output_stem(name: str) -> str:
+    """The file stem of an image's outputs: its name relative to the image folder without the
+    extension, folders joined by '__' (so that cam0/0001.jpg and cam1/0001.jpg stay apart)."""
+    return "__".join(pathlib.PurePath(os.path.splitext(name)[0]).parts)
+
+
 def evaluate(gaussians: Gaussians, scene: SceneData, config, outdir: str, test_cams) -> dict:
-    """Renders the held-out views, writes `outdir/renders/NAME.png` (render | photo) and
-    `outdir/depth/NAME.png` (uint16 mm), and returns mean psnr and ssim (nan if none)."""
+    """Renders the held-out views, writes `outdir/renders/STEM.png` (render | photo) and
+    `outdir/depth/STEM.png` (uint16 mm; `output_stem`), and returns mean psnr and ssim (nan if
+    none)."""
     os.makedirs(os.path.join(outdir, "renders"), exist_ok=True)
     os.makedirs(os.path.join(outdir, "depth"), exist_ok=True)
     indices = scene.test_indices
@@ -56,7 +63,7 @@ def evaluate(gaussians: Gaussians, scene: SceneData, config, outdir: str, test_c
         target = photo.astype(np.float32) / 255.0
         psnrs.append(float(losses.psnr(jnp.asarray(rgb), jnp.asarray(target))))
         ssims.append(float(losses.ssim(jnp.asarray(rgb), jnp.asarray(target))))
-        stem = os.path.splitext(os.path.basename(scene.names[i]))[0]
+        stem = output_stem(scene.names[i])
         side = np.concatenate([(rgb * 255.0 + 0.5).astype(np.uint8), photo], axis=1)
         _write_png(os.path.join(outdir, "renders", f"{stem}.png"), side)
         _write_png(os.path.join(outdir, "depth", f"{stem}.png"), depth_to_png16(depth))

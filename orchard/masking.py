@@ -6,10 +6,11 @@ pixels of everything else turned black. Two depth images are rendered with the p
 the full splat's and the tree's own splat's (the full splat cropped to the tree's box). A tree
 pixel survives where the tree splat covers it (alpha >= `alpha_threshold`) and the full splat is
 not nearer than the tree splat by more than `depth_tolerance_m` (something of another tree, or
-outside the box, is in front). The paper compares the depths strictly; expected depths of the
-two renders differ by the blending of a few Gaussians at every edge, so a small tolerance keeps
-the tree's own pixels. Images whose surviving pixels are under `min_tree_fraction` of the image
-are dropped. The masked depth (tree depth on kept pixels, 0 elsewhere) is the image's depth.
+outside the box, is in front). The paper compares the depths strictly; the depths of the two
+renders (the build's `depth_mode`) differ by the blending of a few Gaussians at every edge, so
+a small tolerance keeps the tree's own pixels. Images whose surviving pixels are under
+`min_tree_fraction` of the image are dropped. The masked depth (tree depth on kept pixels, 0
+elsewhere) is the image's depth.
 """
 
 from __future__ import annotations
@@ -55,8 +56,9 @@ def mask_tree(image, full_depth, tree_depth, tree_alpha, config):
 
     Args:
       image: [H, W, C] photo (any dtype).
-      full_depth: [H, W] expected depth of the full splat (metres).
-      tree_depth: [H, W] expected depth of the tree's splat; tree_alpha: [H, W] its alpha.
+      full_depth: [H, W] depth of the full splat (metres; the build's depth_mode, 'SD' by
+        default).
+      tree_depth: [H, W] the same of the tree's splat; tree_alpha: [H, W] its alpha.
       config: `default_config()` fields (depth_tolerance_m, alpha_threshold).
 
     Returns:

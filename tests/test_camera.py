@@ -49,6 +49,11 @@ def test_look_at_is_a_proper_rigid_transform(xnp, eye, target, up):
     np.testing.assert_allclose(camera.camera_center(m, xnp=xnp), eye, atol=1e-5)
 
 
+def test_look_at_along_up_is_refused():
+    with pytest.raises(ValueError, match="parallel to up"):
+        camera.look_at((0.0, 0.0, 5.0), (0.0, 0.0, 0.0))
+
+
 @XNPS
 @pytest.mark.parametrize("eye,target,up", LOOK_AT_CASES)
 def test_look_at_views_the_target_upright(xnp, eye, target, up):
