@@ -311,6 +311,32 @@ def test_undistort_into_cache(tmp_path):
     stamp = marker.stat().st_mtime_ns
     again = load_colmap(data, undistort=True, cache_dir=cache, downscale=2)
     assert marker.stat().st_mtime_ns == stamp and again.image_paths == scene.image_paths
+    # An incomplete earlier attempt (no marker) is replaced, leaving no temporary behind.
+    out = marker.parent
+    marker.unlink()
+    (out / "junk").write_text("x")
+    load_colmap(data, undistort=True, cache_dir=cache)
+    assert (out / ".complete").exists() and not (out / "junk").exists()
+    assert sorted(p.name for p in out.parent.iterdir()) == [out.name]
+
+
+def test_undistort_keeps_a_copy_another_process_finished_meanwhile(tmp_path, monkeypatch):
+    data, cache = tmp_path / "data", tmp_path / "cache"
+    make_model(data, cams={1: ("SIMPLE_RADIAL", 64, 48, [50.0, 32.0, 24.0, 0.05])}, n_images=2)
+    load_colmap(data, undistort=True, cache_dir=cache)
+    out = next(cache.rglob(".complete")).parent
+    (out / "theirs").write_text("in use")
+    (out / ".complete").unlink()  # as if it were still being made when this process started
+    real = pycolmap.undistort_images
+
+    def racing(output_path, *args, **kwargs):
+        real(output_path, *args, **kwargs)
+        (out / ".complete").write_text("")  # the other process finishes first
+
+    monkeypatch.setattr(pycolmap, "undistort_images", racing)
+    load_colmap(data, undistort=True, cache_dir=cache)
+    assert (out / "theirs").read_text() == "in use"  # not deleted under the other process
+    assert sorted(p.name for p in out.parent.iterdir()) == [out.name]
 
 
 def test_bust(bust_path):

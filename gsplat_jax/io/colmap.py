@@ -28,6 +28,7 @@ import numpy as np
 import pycolmap
 
 from gsplat_jax.camera import intrinsics
+from gsplat_jax.io import atomic
 from gsplat_jax.io.scene import (
     SceneData,
     SceneError,
@@ -110,9 +111,10 @@ def _undistorted_copy(model_dir: str, image_dir: str, image_paths: list[str], ca
         if not _model_format(os.path.join(tmp, "sparse")):
             raise SceneError(f"{model_dir}: pycolmap.undistort_images wrote no model into {tmp}")
         open(os.path.join(tmp, _MARKER), "w").close()
-        if os.path.isdir(out):  # an incomplete earlier attempt
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        # Another process may have finished the same copy meanwhile: keep its folder (it may be
+        # reading it). Otherwise `out` is absent or an incomplete earlier attempt.
+        if not os.path.isfile(os.path.join(out, _MARKER)):
+            atomic.replace_folder(tmp, out)
     finally:
         if os.path.isdir(tmp):
             shutil.rmtree(tmp)
