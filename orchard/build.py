@@ -249,8 +249,8 @@ def build_rendered(config, fruits, trees, tree_gs, out: pathlib.Path) -> None:
                 depth = np.where(np.isfinite(sd.depth), sd.depth, 0.0)
                 alpha = sd.alpha
             else:
-                out, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+" + mode)
-                rgb, depth, alpha = np.asarray(out[..., :3]), np.asarray(out[..., 3]), alpha[..., 0]
+                img, alpha, _ = rendering.render(tree_gs[tid], cam, render_mode="RGB+" + mode)
+                rgb, depth, alpha = np.asarray(img[..., :3]), np.asarray(img[..., 3]), alpha[..., 0]
                 sd = occlusion.scene_depth(tree_gs[tid], cam, config.labels, fruits.owner)
             depth = np.where(np.asarray(alpha) >= config.masking.alpha_threshold, depth, 0.0)
             lab = labels.image_labels(fruits, cam, sd, config.labels)
