@@ -5,8 +5,10 @@ dataset train together in chunks of up to `config.members_per_run` (one vmapped 
 freshnet_jax.train); `--config.sweep_index=k` runs member k alone (a cluster job), and
 `--config.merge=True` then only collects the members' results. Every chunk is a stage
 `train-KEY` (its key covers the training config, the members and the dataset's stage), followed
-by a stage `eval-KEY` holding `rows.jsonl`: each member at every test limit, with 95% bootstrap
-intervals over test images and the paired bootstrap replicates of F1 and neutral F1.
+by a stage `eval-KEY` holding `rows.jsonl`: each member at every test limit, with bootstrap
+intervals over test images (`config.bootstrap.confidence`) and the F1 and neutral F1 of
+`config.tukey.folds` disjoint folds of the test images (grouped by origin; the same folds for
+every member), the observations of the report's Tukey HSD.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from experiments import stages
 from experiments.stages import Stage
 from gsplat_jax.progress import to_jsonable
 
-REPLICATED = ("f1", "neutral_f1")
+FOLDED = ("f1", "neutral_f1")
 
 
 def chunks(members: list[dict], size: int) -> list[list[dict]]:
@@ -79,9 +81,10 @@ def member_thresholds(train_dir: pathlib.Path, num: int) -> list[float]:
     return [float(json.loads(p.read_text())["score_threshold"]) for p in paths]
 
 
-def evaluate_member(pairs, train_set, member, config, threshold: float) -> list[dict]:
+def evaluate_member(pairs, units, train_set, member, config, threshold: float) -> list[dict]:
     """One model's rows at every test limit (detections scoring >= threshold): metrics,
-    intervals and paired replicates; the constant-axis baseline from `train_set`."""
+    bootstrap intervals and fold scores; the constant-axis baseline from `train_set`.
+    units: [images] the origin of each test image (`Sample.origin`), which sets its fold."""
     from experiments.analysis import stats
     from freshnet_jax import metrics
     from freshnet_jax.train import constant_axis
@@ -89,6 +92,7 @@ def evaluate_member(pairs, train_set, member, config, threshold: float) -> list[
     ious = metrics.pairwise_ious(pairs)
     axis = constant_axis(train_set, float(member["train_limit"]))
     boot = config.bootstrap
+    fold = stats.fold_indices(units, int(config.tukey.folds), int(config.tukey.seed))
     rows = []
     for limit in config.test_limits:
         records = metrics.image_records(pairs, float(limit), ious=ious)
@@ -101,11 +105,12 @@ def evaluate_member(pairs, train_set, member, config, threshold: float) -> list[
         intervals = stats.percentile_interval(
             {k: v for k, v in reps.items() if k != "per_bin"}, float(boot.confidence)
         )
+        folds = stats.fold_statistics(records, fold, statistic)
         row = dict(
             source=member["source"], role=member["role"], train_limit=member["train_limit"],
             seed=member["seed"], test_limit=float(limit),
             metrics={k: v for k, v in values.items() if k != "per_bin"},
-            intervals=intervals, replicates={k: reps[k] for k in REPLICATED},
+            intervals=intervals, folds={k: folds[k] for k in FOLDED},
             per_bin=values["per_bin"],
         )  # fmt: skip
         if config.get("record_axes", False):
@@ -126,7 +131,8 @@ def eval_stage(workdir, config, chunk, dataset_path, train: Stage, test_path=Non
 
     test_path = dataset_path if test_path is None else test_path
     key = dict(test_limits=list(config.test_limits), bootstrap=config.bootstrap.to_dict(),
-               test=str(test_path), axes=bool(config.get("record_axes", False)))  # fmt: skip
+               tukey=config.tukey.to_dict(), test=str(test_path),
+               axes=bool(config.get("record_axes", False)))  # fmt: skip
 
     def build(out: pathlib.Path):
         dataset, train_set = read_dataset(test_path), read_dataset(dataset_path)
@@ -134,9 +140,10 @@ def eval_stage(workdir, config, chunk, dataset_path, train: Stage, test_path=Non
         variables = restore_best_variables(str(train.path))
         thresholds = member_thresholds(train.path, len(chunk))
         rows = []
+        units = [s.origin or s.id for s in dataset.split("test")]  # predict's image order
         for member, var, t in zip(chunk, variables, thresholds, strict=True):
             pairs = train_lib.predict(var, cfg, dataset, "test")
-            rows += evaluate_member(pairs, train_set, member, config, t)
+            rows += evaluate_member(pairs, units, train_set, member, config, t)
         text = "".join(json.dumps(to_jsonable(r)) + "\n" for r in rows)
         (out / "rows.jsonl").write_text(text)
         return dict(rows=len(rows))

@@ -12,9 +12,9 @@ from experiments.analysis import report, sweep_rows
 
 TRAIN_LIMITS = (1.0, 0.95, 0.55)
 TEST_LIMITS = (1.0, 0.95, 0.85, 0.5)
-# Neutral F1 of each train limit: 0.95 is clearly best, 0.55 clearly worst (sd of replicates 0.005).
+# Neutral F1 of each train limit: 0.95 is clearly best, 0.55 clearly worst (sd of folds 0.005).
 TRUE_NEUTRAL_F1 = {1.0: 0.85, 0.95: 0.90, 0.55: 0.70}
-R = 100
+K = 10  # folds
 EDGES = [0.0, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
 
 
@@ -29,14 +29,14 @@ def _intervals(m):
 
 
 def fake_occlusion_rows(seed=0):
-    """2 sources x 3 train limits x 4 test limits, one seed, R replicates, per_bin everywhere."""
+    """2 sources x 3 train limits x 4 test limits, one seed, K fold scores, per_bin everywhere."""
     rng = np.random.default_rng(seed)
     rows = []
     for source in ("original", "rendered"):
         for tr in TRAIN_LIMITS:
             for te in TEST_LIMITS:
-                reps = TRUE_NEUTRAL_F1[tr] - 0.02 * (1 - te) + 0.005 * rng.standard_normal(R)
-                m = _metrics(rng, float(reps.mean()))
+                folds = TRUE_NEUTRAL_F1[tr] - 0.02 * (1 - te) + 0.005 * rng.standard_normal(K)
+                m = _metrics(rng, float(folds.mean()))
                 per_bin = {
                     "edges": EDGES,
                     "num_labels": [10] * 8,
@@ -53,7 +53,7 @@ def fake_occlusion_rows(seed=0):
                         test_limit=te,
                         metrics=m,
                         intervals=_intervals(m),
-                        replicates={"neutral_f1": list(reps), "f1": list(reps - 0.05)},
+                        folds={"neutral_f1": list(folds), "f1": list(folds - 0.05)},
                         per_bin=per_bin,
                     )
                 )
@@ -166,6 +166,49 @@ def test_significance_ranks_hand_case():
     np.testing.assert_allclose(np.mean([ranks_a, ranks_b], axis=0), [2.0, 1.0, 2.5])
 
 
+def _one_test_limit(folds_by_train: dict):
+    """Occlusion rows of one source and test limit, {train limit: fold scores}."""
+    rows = []
+    for tr, folds in folds_by_train.items():
+        m = _metrics(np.random.default_rng(0), float(np.nanmean(folds)))
+        rows.append(sweep_rows.OcclusionRow.from_dict(dict(
+            source="rendered", train_limit=tr, seed=0, test_limit=0.85, metrics=m,
+            intervals=_intervals(m), folds={"neutral_f1": list(folds), "f1": list(folds)},
+        )))  # fmt: skip
+    return rows
+
+
+def test_tukey_runs_on_fold_scores_so_a_small_difference_stays_insignificant():
+    """Two train limits 0.01 apart with a fold spread of 0.03: one best group. (On bootstrap
+    replicates of the same spread, the old observations, HSD called this significant once
+    there were enough resamples, since it divided their spread by sqrt(R) again.)"""
+    rng = np.random.default_rng(4)
+    base = 0.03 * rng.standard_normal(10)
+    rows = _one_test_limit({1.0: 0.51 + base + 0.01 * rng.standard_normal(10),
+                            0.95: 0.50 + base + 0.03 * rng.standard_normal(10)})  # fmt: skip
+    best, _ = sweep_rows.occlusion_statistics(rows)
+    assert sorted(best[0]["best_group"].split(";")) == ["100", "95"]
+
+
+def test_a_fold_without_labels_is_dropped_from_every_train_limit_alike():
+    """A NaN fold of the worst model (no labels there) leaves it ranked last: its mean and the
+    others' are taken over the same, finite folds."""
+    folds = {1.0: np.full(6, 0.5), 0.85: np.full(6, 0.4), 0.55: np.full(6, 0.1)}
+    folds = {k: v + 0.001 * np.arange(6) for k, v in folds.items()}
+    folds[0.55][2] = np.nan
+    rows = _one_test_limit(folds)
+    best, train = sweep_rows.occlusion_statistics(rows)
+    assert best[0]["best_group"] == "100"
+    assert [r["average_rank"] for r in train] == [1.0, 2.0, 3.0]
+
+
+def test_rows_without_fold_scores_are_refused():
+    row = fake_occlusion_rows()[0]
+    del row["folds"]
+    with pytest.raises(ValueError, match="no 'folds'"):
+        sweep_rows.OcclusionRow.from_dict(row)
+
+
 def test_figures_are_valid_pngs(outdir):
     pngs = sorted((outdir / "figures").glob("*.png"))
     assert len(pngs) == 2 + 2 + 2 + 3
@@ -222,7 +265,7 @@ def test_pct_and_jsonl_round_trip(tmp_path):
     assert sweep_rows.read_jsonl(path) == rows
 
 
-def test_seeds_are_averaged_and_replicates_concatenated():
+def test_seeds_are_averaged_and_folds_concatenated():
     rows0 = fake_occlusion_rows()
     rows1 = [
         dict(r, seed=1, metrics=dict(r["metrics"], f1=r["metrics"]["f1"] + 0.1)) for r in rows0
@@ -232,8 +275,8 @@ def test_seeds_are_averaged_and_replicates_concatenated():
     assert len(table) == 24 and all(r["num_seeds"] == 2 for r in table)
     first = next(r for r in table if (r["train_limit"], r["test_limit"]) == (1.0, 1.0))
     np.testing.assert_allclose(first["f1"], rows0[0]["metrics"]["f1"] + 0.05)
-    samples = sweep_rows.replicate_samples(parsed)
-    assert all(v.shape == (2 * R,) for v in samples.values())
+    samples = sweep_rows.fold_samples(parsed)
+    assert all(v.shape == (2 * K,) for v in samples.values())
 
 
 def test_rows_in_the_shape_of_metrics_evaluate_and_percentile_interval():

@@ -65,6 +65,30 @@ def test_bootstrap_of_metric_records_is_exact_on_identical_images():
     assert np.isnan(high[1])
 
 
+def test_folds_keep_a_unit_together_and_deal_units_evenly():
+    units = ["p0", "p0", "p1", "p2", "p2", "p2", "p3", "p4", "p5", "p6"]
+    fold = stats.fold_indices(units, folds=3, seed=0)
+    for u in set(units):  # every sample of a unit in one fold
+        assert len({int(f) for f, v in zip(fold, units, strict=True) if v == u}) == 1
+    per_fold = [len({v for f, v in zip(fold, units, strict=True) if f == k}) for k in range(3)]
+    assert sorted(per_fold) == [2, 2, 3]  # 7 units dealt round-robin
+    np.testing.assert_array_equal(fold, stats.fold_indices(units, 3, 0))
+    assert not np.array_equal(fold, stats.fold_indices(units, 3, 1))
+    assert stats.fold_indices(["a", "b"], folds=10, seed=0).tolist() in ([0, 1], [1, 0])
+    assert stats.fold_indices(["a", "a"], folds=2, seed=0).tolist() == [0, 0]
+    with pytest.raises(ValueError, match="folds=1"):
+        stats.fold_indices(units, folds=1, seed=0)
+
+
+def test_fold_statistics_score_each_fold_alone():
+    values = np.arange(6.0)
+    fold = np.array([0, 1, 0, 1, 2, 2])
+    out = stats.fold_statistics(list(values), fold, lambda s: {"mean": float(np.mean(s))})
+    np.testing.assert_allclose(out["mean"], [1.0, 2.0, 4.5])
+    with pytest.raises(ValueError, match="5 folds for 6 samples"):
+        stats.fold_statistics(list(values), fold[:5], np.mean)
+
+
 def test_tukey_matches_scipy_documented_example():
     res = stats.tukey_groups(SCIPY_GROUPS)
     assert res.names == ["group1", "group2", "group0"]  # best mean first

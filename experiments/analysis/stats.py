@@ -4,7 +4,11 @@ compact letters, average ranks.
 The paper reports 95% bootstrap intervals (its figures' vertical bars), the best-performing
 group of train settings per test setting by Tukey's HSD (Table 2) and significance letters and
 average ranks (Table 3). Tukey's HSD here is one all-pairs test (scipy.stats.tukey_hsd), not
-repeated two-group ANOVAs as in the authors' scripts.
+repeated two-group ANOVAs as in the authors' scripts, and its observations are independent:
+the scores of disjoint folds of the test images (`fold_indices`, `fold_statistics`), not
+bootstrap replicates, whose spread is already a standard error (HSD would divide it by the
+square root of their number again, so that any difference turned significant with enough
+resamples).
 """
 
 from __future__ import annotations
@@ -46,6 +50,32 @@ def bootstrap(
     else:
         draws = [statistic([samples[j] for j in i]) for i in idx]
     return _stack(draws)
+
+
+def fold_indices(units: Sequence, folds: int, seed: int) -> np.ndarray:
+    """[n] fold of each of n samples: the distinct `units` (e.g. the photo or view an image
+    comes from) shuffled by `seed` and dealt round-robin into min(folds, distinct units) folds,
+    so that samples of one unit share a fold (one unit: one fold, too few for a test). Same
+    (units, folds, seed), same folds."""
+    if folds < 2:
+        raise ValueError(f"fold_indices: folds={folds}, need at least 2")
+    names, unit_of = np.unique(np.asarray([str(u) for u in units]), return_inverse=True)
+    if len(names) < 1:
+        raise ValueError("fold_indices: no samples")
+    order = np.random.default_rng(seed).permutation(len(names))
+    fold_of_unit = np.empty(len(names), np.int64)
+    fold_of_unit[order] = np.arange(len(names)) % min(folds, len(names))
+    return fold_of_unit[unit_of]
+
+
+def fold_statistics(samples: Sequence, fold: np.ndarray, statistic: Callable) -> object:
+    """`statistic` of each fold's samples (fold: [n] from `fold_indices`), stacked like
+    `bootstrap`'s replicates: each leaf [K, ...], K = the number of folds."""
+    fold = np.asarray(fold)
+    if len(fold) != len(samples):
+        raise ValueError(f"fold_statistics: {len(fold)} folds for {len(samples)} samples")
+    return _stack([statistic([samples[j] for j in np.flatnonzero(fold == k)])
+                   for k in range(int(fold.max()) + 1)])  # fmt: skip
 
 
 def _stack(draws: list):

@@ -12,9 +12,9 @@ Occlusion-sweep row, one per (source, train_limit, seed, test_limit):
   intervals: {name: [low, high]} 95% bootstrap intervals over test images (f1 and neutral_f1
     required, others optional; nested dicts such as 'per_bin' are read only as below, so
     `stats.percentile_interval(replicates)` can be passed as it is);
-  replicates: {'neutral_f1': [R], 'f1': [R]} bootstrap replicates. The same resample indices
-    are used for every train limit (and seed) of a source at one test limit, and R is the same
-    for all rows of a source;
+  folds: {'neutral_f1': [K], 'f1': [K]} the scores of K disjoint folds of the test images
+    (`stats.fold_indices`; NaN for a fold without labels). The folds are the same for every
+    train limit (and seed) of a source at one test limit, and K is the same for all its rows;
   per_bin (optional; else metrics['per_bin']): {'edges': [B+1] occlusion fractions,
     'num_labels': [B], 'recall': [B], 'position_error_mm': [B], 'angle_error_deg': [B]}, with
     optional bin intervals {metric: [low [B], high [B]]} in per_bin['intervals'] or else in
@@ -26,8 +26,9 @@ Dataset-size row, one per (kind, fraction, seed):
   predicted_axes, true_axes: [M][3] unit fruit axes of the matched test fruits (same frame).
 
 Seeds: every CSV has one row per setting with the metrics and interval bounds averaged over seeds
-(`num_seeds` says how many). The samples handed to Tukey's HSD are the replicates of all seeds,
-concatenated in seed order, so seed-to-seed spread counts as well as test-image resampling.
+(`num_seeds` says how many). The samples handed to Tukey's HSD are the fold scores of all seeds,
+concatenated in seed order, so seed-to-seed spread counts as well as the spread over test
+images.
 """
 
 from __future__ import annotations
@@ -130,7 +131,7 @@ class OcclusionRow:
     test_limit: float
     metrics: dict[str, float]
     intervals: dict[str, tuple[float, float]]
-    replicates: dict[str, np.ndarray]  # name -> [R]
+    folds: dict[str, np.ndarray]  # name -> [K]
     per_bin: dict | None = None  # see _per_bin
 
     @classmethod
@@ -140,9 +141,12 @@ class OcclusionRow:
         if d.get("source") not in SOURCES:
             raise ValueError(f"{where}: source must be one of {SOURCES}, got {d.get('source')!r}")
         where = f"{where} ({d['source']}, train {d.get('train_limit')}, seed {d.get('seed')})"
-        reps = {k: np.asarray(v, np.float64) for k, v in d.get("replicates", {}).items()}
-        if "neutral_f1" not in reps or reps["neutral_f1"].ndim != 1:
-            raise ValueError(f"{where}: replicates need a 1D 'neutral_f1' list")
+        if "folds" not in d:
+            raise ValueError(f"{where}: no 'folds' (rows written before 2026-12-25 carry "
+                             "bootstrap replicates instead; evaluate the sweep again)")  # fmt: skip
+        folds = {k: np.asarray(v, np.float64) for k, v in d["folds"].items()}
+        if "neutral_f1" not in folds or folds["neutral_f1"].ndim != 1:
+            raise ValueError(f"{where}: folds need a 1D 'neutral_f1' list")
         return cls(
             source=d["source"],
             train_limit=_limit(d["train_limit"], where),
@@ -150,7 +154,7 @@ class OcclusionRow:
             test_limit=_limit(d["test_limit"], where),
             metrics=_metrics(d["metrics"], where),
             intervals=_intervals(d["intervals"], where),
-            replicates=reps,
+            folds=folds,
             per_bin=_per_bin(d, where),
         )
 
@@ -234,13 +238,13 @@ def occlusion_table(rows: Sequence[OcclusionRow]) -> list[dict]:
     ]
 
 
-def replicate_samples(rows: Sequence[OcclusionRow], metric: str = "neutral_f1") -> dict:
-    """(source, train_limit, test_limit) -> [S * R] replicates of all seeds, in seed order."""
+def fold_samples(rows: Sequence[OcclusionRow], metric: str = "neutral_f1") -> dict:
+    """(source, train_limit, test_limit) -> [S * K] fold scores of all seeds, in seed order."""
     out = {}
     for key, g in group_by(rows, "source", "train_limit", "test_limit").items():
-        if len({len(r.replicates[metric]) for r in g}) != 1:
-            raise ValueError(f"occlusion rows {key}: seeds have different replicate counts")
-        out[key] = np.concatenate([r.replicates[metric] for r in g])
+        if len({len(r.folds[metric]) for r in g}) != 1:
+            raise ValueError(f"occlusion rows {key}: seeds have different fold counts")
+        out[key] = np.concatenate([r.folds[metric] for r in g])
     return out
 
 
@@ -267,14 +271,14 @@ def significance_ranks(means: Sequence[float], pvalues: np.ndarray, alpha: float
 
 
 def occlusion_statistics(rows: Sequence[OcclusionRow], alpha: float = 0.05):
-    """Table 2 and Table 3 of the paper from the neutral-F1 replicates.
+    """Table 2 and Table 3 of the paper from the neutral-F1 fold scores.
 
     Returns (best_rows, train_rows): best_groups.csv rows (per source and test limit, the train
     limits in the best-performing Tukey HSD group, best mean first) and train_performance.csv
     rows (per source and train limit: neutral F1 averaged over test limits, its Tukey letters on
-    the replicates of that average, the average significance rank over test limits
+    the fold scores of that average, the average significance rank over test limits
     (`significance_ranks`) and how many test limits have the train limit in the best group)."""
-    samples = replicate_samples(rows)
+    samples = fold_samples(rows)
     point = {
         (r["source"], r["train_limit"], r["test_limit"]): r["neutral_f1"]
         for r in occlusion_table(rows)
@@ -287,8 +291,7 @@ def occlusion_statistics(rows: Sequence[OcclusionRow], alpha: float = 0.05):
         in_best = np.zeros((len(tests), len(trains)), int)
         for j, te in enumerate(tests):
             group = {n: samples[(source, tr, te)] for n, tr in zip(names, trains, strict=True)}
-            pvalues, best_group, _ = _tukey(group, alpha)
-            means = [float(np.mean(group[n])) for n in names]
+            pvalues, best_group, _, means = _tukey(group, alpha)
             best = sorted(best_group, key=lambda n: -means[names.index(n)])
             in_best[j] = [n in best for n in names]
             ranks[j] = significance_ranks(means, pvalues, alpha)
@@ -302,7 +305,7 @@ def occlusion_statistics(rows: Sequence[OcclusionRow], alpha: float = 0.05):
                 )
             )
         if len({len(samples[(source, tr, te)]) for tr in trains for te in tests}) != 1:
-            raise ValueError(f"occlusion rows of {source!r}: replicate counts differ")
+            raise ValueError(f"occlusion rows of {source!r}: fold counts differ")
         averaged = {
             n: np.mean([samples[(source, tr, te)] for te in tests], axis=0)
             for n, tr in zip(names, trains, strict=True)
@@ -325,23 +328,27 @@ def occlusion_statistics(rows: Sequence[OcclusionRow], alpha: float = 0.05):
 
 def _tukey(samples: dict[str, np.ndarray], alpha: float):
     """stats.tukey_groups on {name: [N] samples} -> (p-values [G, G] in the order of `samples`,
-    names in the best-performing group, {name: compact letters})."""
+    names in the best-performing group, {name: compact letters}, [G] the means the test
+    compared, in the order of `samples`)."""
     arrays = {n: np.asarray(v, np.float64).reshape(-1) for n, v in samples.items()}
     if len({len(v) for v in arrays.values()}) == 1:
-        # Paired replicates: a resample with no test labels is NaN for every member; drop
-        # such resamples from all members alike, keeping the pairing.
+        # Paired folds: a fold with no test labels is NaN for every member; drop such folds
+        # from all members alike, keeping the pairing (and the means on the same folds).
         keep = np.all(np.isfinite(np.stack(list(arrays.values()))), axis=0)
         arrays = {n: v[keep] for n, v in arrays.items()}
     if any(len(v) < 2 or not np.all(np.isfinite(v)) for v in arrays.values()) or len(arrays) < 2:
-        # Too few finite replicates to test (e.g. a test limit that leaves no labels): no
+        # Too few finite folds to test (e.g. a test limit that leaves no labels): no
         # significant differences, every member in the best group.
         names = list(samples)
         pvalues = np.full((len(names), len(names)), np.nan)
-        return pvalues, names, {n: "a" for n in names}
+        means = [float(np.mean(v[np.isfinite(v)])) if np.isfinite(v).any() else float("nan")
+                 for v in arrays.values()]  # fmt: skip
+        return pvalues, names, {n: "a" for n in names}, means
     result = stats.tukey_groups(arrays, alpha=alpha)
     order = [list(result.names).index(n) for n in samples]
     pvalues = np.asarray(result.pvalues)[np.ix_(order, order)]
-    return pvalues, list(result.best_group), dict(result.letters)
+    means = [float(result.means[k]) for k in order]
+    return pvalues, list(result.best_group), dict(result.letters), means
 
 
 def bins_average(rows: Sequence[OcclusionRow]) -> dict:
