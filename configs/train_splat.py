@@ -4,7 +4,8 @@
         --config.data=PATH [--config.downscale=4] [--config.max_steps=7000]
 
 Variants after ':': `smoke` (seconds, for tests), `paper` (the paper's settings: cap 7,000,000,
-37,000 steps, images at 3200 px; for a GPU machine).
+37,000 steps, pose refinement; for a GPU machine). The paper trained on images at 3200 px:
+set --config.downscale for the photos at hand (6048 px photos: 2).
 """
 
 from __future__ import annotations

@@ -31,7 +31,10 @@ def scene_stage(workdir, config) -> tuple[pathlib.Path, Stage | None]:
     if scene.kind == "colmap":
         path = pathlib.Path(scene.path).expanduser().absolute()
         if not (path / "sparse").is_dir() or not (path / "images").is_dir():
-            raise ValueError(f"{path}: a scene needs images/ and sparse/0/ (config.scene.path)")
+            raise ValueError(
+                f"{path}: a scene needs images/ and sparse/ (the model in sparse/0/ or sparse/; "
+                "config.scene.path)"
+            )
         return path, None
     if scene.kind != "synthetic":
         raise ValueError(f"config.scene.kind must be 'synthetic' or 'colmap', got {scene.kind!r}")

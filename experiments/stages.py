@@ -49,7 +49,11 @@ class Stage:
     @property
     def info(self) -> dict:
         """The STAGE.json of a finished stage."""
-        return json.loads((self.path / MARKER).read_text())
+        path = self.path / MARKER
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not JSON ({e}); delete its stage folder to rebuild") from e
 
 
 def is_finished(path: pathlib.Path) -> bool:

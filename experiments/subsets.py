@@ -63,17 +63,31 @@ def subset_stage(workdir, config, kind, fraction, seed, prepared, reference: int
 
 
 def size_roles(workdir, config, prepared) -> tuple[dict, list[dict], int]:
-    """({role: (train dataset, stage, original test dataset)}, members, reference labels)."""
+    """({role: (train dataset, stage, original test dataset)}, members, reference labels).
+
+    Each kind's fractions are first capped to what its parents hold (`feasible_fraction`);
+    fractions that cap to the same value make one subset, not several identical ones that the
+    report would average as if they were seeds."""
     from orchard.dataset import read_dataset
 
     original_path, _ = prepared["original"]
-    reference = read_dataset(original_path).num_labels("train", float(config.train_limit))
+    limit = float(config.train_limit)
+    original = read_dataset(original_path).num_labels("train", limit)
+    rendered = read_dataset(prepared["rendered_full"][0]).num_labels("train", limit)
+    reference = original
     roles, members = {}, []
     for kind in KINDS:
+        capped: dict[float, list[float]] = {}
         for fraction in config.fractions[kind]:
+            f = feasible_fraction(kind, float(fraction), original, rendered, reference)
+            capped.setdefault(f, []).append(float(fraction))
+        for f, asked in capped.items():
+            if asked != [f]:
+                logging.warning("subset %s: fractions %s cap to x%.3f (all the labels there "
+                                "are): one subset", kind, asked, f)  # fmt: skip
             for seed in config.seeds:
-                stage = subset_stage(workdir, config, kind, fraction, seed, prepared, reference)
-                name = role_name(kind, fraction, seed)
+                stage = subset_stage(workdir, config, kind, f, seed, prepared, reference)
+                name = role_name(kind, f, seed)
                 roles[name] = (stage.path / "dataset", stage, original_path)
                 members.append(dict(source=kind, role=name, train_limit=float(config.train_limit),
                                     seed=int(seed)))  # fmt: skip
@@ -84,10 +98,13 @@ def size_row(row: dict, roles: dict) -> dict:
     """An evaluation row (experiments.sweep) as a dataset-size report row."""
     kind, rest = row["role"].split("@")
     _, stage, _ = roles[row["role"]]
+    summary = stage.info.get("summary", {})
+    if "train_labels" not in summary:
+        raise ValueError(f"{stage.path / stages.MARKER}: no summary.train_labels (not a subset)")
     return dict(
         kind=kind,
-        fraction=float(stage.info["summary"].get("fraction", rest.split("#")[0])),
-        train_labels=int(stage.info["summary"]["train_labels"]),
+        fraction=float(summary.get("fraction", rest.split("#")[0])),
+        train_labels=int(summary["train_labels"]),
         seed=row["seed"],
         metrics=row["metrics"],
         intervals=row["intervals"],
@@ -100,6 +117,10 @@ def effort(prepared) -> dict:
     """manual_annotations and labels_produced (all train labels of both sources), for the
     annotation-effort table (paper Table 4)."""
     datasets = prepared["datasets"]
-    build = json.loads((datasets.path / "build.json").read_text())
-    produced = sum(int(build[s]["labels"]) for s in ("original", "rendered") if s in build)
-    return dict(manual_annotations=int(build["num_annotations"]), labels_produced=produced)
+    path = datasets.path / "build.json"
+    build = json.loads(path.read_text())
+    try:
+        produced = sum(int(build[s]["labels"]) for s in ("original", "rendered") if s in build)
+        return dict(manual_annotations=int(build["num_annotations"]), labels_produced=produced)
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not an orchard.build summary ({type(e).__name__} {e})") from e

@@ -20,6 +20,7 @@ import ml_collections
 from absl import logging
 
 from experiments import stages
+from experiments.analysis.sweep_rows import read_jsonl
 from experiments.stages import Stage
 from gsplat_jax.progress import to_jsonable
 
@@ -78,7 +79,13 @@ def member_thresholds(train_dir: pathlib.Path, num: int) -> list[float]:
         paths = [train_dir / "eval" / "test_metrics.json"]
     else:
         paths = [train_dir / "eval" / f"member_{k}" / "test_metrics.json" for k in range(num)]
-    return [float(json.loads(p.read_text())["score_threshold"]) for p in paths]
+    out = []
+    for p in paths:
+        doc = json.loads(p.read_text())
+        if "score_threshold" not in doc:
+            raise ValueError(f"{p}: no score_threshold (not written by freshnet_jax.train)")
+        out.append(float(doc["score_threshold"]))
+    return out
 
 
 def evaluate_member(pairs, units, train_set, member, config, threshold: float) -> list[dict]:
@@ -92,10 +99,12 @@ def evaluate_member(pairs, units, train_set, member, config, threshold: float) -
     ious = metrics.pairwise_ious(pairs)
     axis = constant_axis(train_set, float(member["train_limit"]))
     boot = config.bootstrap
+    # The ground truth of the training run's validation and test_metrics.json.
+    truncation = float(config.train.test_truncation_limit)
     fold = stats.fold_indices(units, int(config.tukey.folds), int(config.tukey.seed))
     rows = []
     for limit in config.test_limits:
-        records = metrics.image_records(pairs, float(limit), ious=ious)
+        records = metrics.image_records(pairs, float(limit), ious=ious, truncation_limit=truncation)
 
         def statistic(rs, axis=axis):
             return metrics.evaluate_records(rs, score_threshold=threshold, constant_axis=axis)
@@ -171,7 +180,7 @@ def run_members(workdir, config, members: list[dict], datasets: dict) -> list | 
         else:
             train = train_stage(workdir, config, chunk, path, parent)
         ev = eval_stage(workdir, config, chunk, path, train, *test)
-        rows += [json.loads(line) for line in (ev.path / "rows.jsonl").read_text().splitlines()]
+        rows += read_jsonl(ev.path / "rows.jsonl")
     if missing:
         logging.error("merge: %d of %d members have not finished training", missing, len(todo))
         return None

@@ -1,5 +1,5 @@
 """Tests of experiments.analysis.stats: bootstrap against a closed form, Tukey's HSD against
-scipy's documented example, compact letters, ranks."""
+scipy's documented example, compact letters, folds."""
 
 import itertools
 
@@ -136,13 +136,3 @@ def test_compact_letters_share_a_letter_iff_not_significant():
         for i, j in pairs:
             shares = bool(set(letters[i]) & set(letters[j]))
             assert shares == ((i, j) not in sig), (sig, letters)
-
-
-def test_average_ranks_with_ties():
-    table = np.array([[0.9, 0.8], [0.9, 0.7], [0.5, 0.9]])
-    np.testing.assert_allclose(stats.average_ranks(table), [1.75, 2.25, 2.0])
-    np.testing.assert_allclose(
-        stats.average_ranks(table, higher_is_better=False), [2.25, 1.75, 2.0]
-    )
-    with pytest.raises(ValueError):
-        stats.average_ranks(np.array([1.0, 2.0]))

@@ -2,12 +2,14 @@
 process runs, member thresholds, configs, and the user-scene checks."""
 
 import json
+import pathlib
 
 import ml_collections
 import pytest
 
 from configs import dataset_size_sweep, occlusion_sweep
 from experiments import pipeline, subsets, sweep
+from experiments.stages import Stage
 
 
 def _members():
@@ -91,7 +93,7 @@ def test_role_names_round_trip():
 def test_user_scene_and_splat_errors(tmp_path):
     config = occlusion_sweep.get_config("smoke")
     config.scene.kind, config.scene.path = "colmap", str(tmp_path)
-    with pytest.raises(ValueError, match="images/ and sparse/0/"):
+    with pytest.raises(ValueError, match=r"images/ and sparse/ \(the model in sparse/0/"):
         pipeline.scene_stage(tmp_path / "work", config)
     config.scene.kind = "nerf"
     with pytest.raises(ValueError, match="'synthetic' or 'colmap'"):
@@ -109,3 +111,33 @@ def test_feasible_fraction_caps_at_what_the_parents_hold():
     assert subsets.feasible_fraction("mixed", 2.0, 100, 50, 100) == pytest.approx(0.98)
     assert subsets.feasible_fraction("mixed", 5.0, 100, 300, 100) == pytest.approx(3.92)
     assert subsets.feasible_fraction("mixed", 3.0, 100, 300, 100) == 3.0
+
+
+def test_fractions_that_cap_alike_make_one_subset(monkeypatch):
+    """Mixed x2..5 with 100 original and 62 rendered labels all cap to 2 x 62 x 0.98 / 100:
+    one subset per seed, not four identical ones."""
+    import types
+
+    from orchard import dataset as dataset_lib
+
+    counts = {"orig": 100, "rend": 62}
+    monkeypatch.setattr(dataset_lib, "read_dataset", lambda path: types.SimpleNamespace(
+        num_labels=lambda split, limit: counts[str(path)]))  # fmt: skip
+    made = []
+
+    def stage(workdir, config, kind, fraction, seed, prepared, reference):
+        made.append((kind, fraction, seed))
+        return Stage("subset", f"{kind}{fraction}{seed}", pathlib.Path("/x"))
+
+    monkeypatch.setattr(subsets, "subset_stage", stage)
+    config = ml_collections.ConfigDict(dict(
+        train_limit=0.95, seeds=(0, 1),
+        fractions=dict(original=(0.5, 1.0), rendered=(1.0,), mixed=(1.0, 2.0, 3.0, 4.0, 5.0)),
+    ))  # fmt: skip
+    prepared = {"original": ("orig", None), "rendered_full": ("rend", None)}
+    roles, members, reference = subsets.size_roles("/w", config, prepared)
+    assert reference == 100
+    mixed = sorted({f for k, f, _ in made if k == "mixed"})
+    assert mixed == [1.0, pytest.approx(2 * 62 * 0.98 / 100)]
+    assert sorted({f for k, f, _ in made if k == "rendered"}) == [pytest.approx(0.62 * 0.98)]
+    assert len(made) == 2 * (2 + 1 + 2) and len(members) == len(made) == len(roles)

@@ -1,5 +1,5 @@
 """Statistics of the sweeps: bootstrap intervals over test images, Tukey's HSD groups with
-compact letters, average ranks.
+compact letters (the ranks of Table 3 are `sweep_rows.significance_ranks`).
 
 The paper reports 95% bootstrap intervals (its figures' vertical bars), the best-performing
 group of train settings per test setting by Tukey's HSD (Table 2) and significance letters and
@@ -189,13 +189,3 @@ def tukey_groups(
     best = [n for n, pv in zip(ordered, pvalues[0], strict=True) if not pv < alpha]
     letters = dict(zip(ordered, compact_letters(pvalues, alpha), strict=True))
     return TukeyResult(ordered, means[order], pvalues, best, letters)
-
-
-def average_ranks(table: np.ndarray, higher_is_better: bool = True) -> np.ndarray:
-    """table: [members, conditions] scores -> [members] mean rank over conditions (1 = best in a
-    condition; ties get the average of their ranks)."""
-    t = np.asarray(table, np.float64)
-    if t.ndim != 2 or not np.all(np.isfinite(t)):
-        raise ValueError(f"average_ranks: need a finite [members, conditions] table, got {t.shape}")
-    ranks = scipy.stats.rankdata(-t if higher_is_better else t, method="average", axis=0)
-    return ranks.mean(axis=1)

@@ -198,7 +198,7 @@ class DatasetSizeRow:
 
 
 def read_jsonl(path) -> list[dict]:
-    """Rows saved one JSON object per line (what the sweeps may store beside the report)."""
+    """Rows saved one JSON object per line (the sweeps' eval stages' rows.jsonl)."""
     path = pathlib.Path(path)
     rows = []
     for i, line in enumerate(path.read_text().splitlines()):
