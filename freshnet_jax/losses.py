@@ -2,7 +2,10 @@
 
 Assignment (TR3D): each included fruit is assigned to its k nearest valid locations (here also
 within `assign_radius_m`, so that a fruit without points nearby takes no far location); a
-location chosen by several fruits takes the nearest. The occlusion limit is a mask, so one batch
+location chosen by several fruits takes the nearest. With `assign_inside_box`, a fruit takes
+only its nearest locations inside its box (grown by `assign_box_margin_m`), the k nearest of all
+only when none is inside: an occluded fruit's nearest locations are otherwise half on its
+occluders. The occlusion limit is a mask, so one batch
 serves models trained with different limits: fruits with gt_valid & occlusion <= limit are
 positives; locations that would belong to a fruit over the limit are left out of the
 objectness loss (`ignore_excluded`), neither positive nor background.
@@ -70,12 +73,26 @@ def axis_loss(pred, true, kind: str):
     raise ValueError(f"loss.axis_loss must be 'cos' or 'abs_cos', got {kind!r}")
 
 
-def assign(locations, location_valid, gt_center, gt_mask, k: int, radius: float):
+def inside_boxes(locations, gt_center, gt_rotation, gt_size, margin: float):
+    """One sample: [M, Q] bool, location q (locations [Q, 3]) inside box m (gt_center [M, 3],
+    gt_rotation [M, 3, 3] axes as columns, gt_size [M, 3] full extents) grown by `margin` m."""
+    local = jnp.einsum("mji,mqj->mqi", gt_rotation, locations[None] - gt_center[:, None])
+    return jnp.all(jnp.abs(local) <= gt_size[:, None] / 2 + margin, axis=-1)
+
+
+def assign(locations, location_valid, gt_center, gt_mask, k: int, radius: float, inside=None):
     """One sample. locations: [Q, 3], location_valid: [Q], gt_center: [M, 3], gt_mask: [M]
-    -> (target [Q] int32 index into M (meaningful where positive), positive [Q] bool)."""
+    -> (target [Q] int32 index into M (meaningful where positive), positive [Q] bool).
+
+    inside: optional [M, Q] bool (`inside_boxes`): a fruit then takes only its k nearest
+    locations inside its box, and the k nearest of all (TR3D) only when none is inside."""
     d2 = jnp.sum((gt_center[:, None, :] - locations[None, :, :]) ** 2, axis=-1)  # [M, Q]
     d2 = jnp.where(gt_mask[:, None] & location_valid[None, :], d2, jnp.inf)
-    neg, nearest = jax.lax.top_k(-d2, k)  # [M, k]
+    pick = d2
+    if inside is not None:
+        inside = inside & jnp.isfinite(d2)
+        pick = jnp.where(inside | ~jnp.any(inside, axis=1, keepdims=True), d2, jnp.inf)
+    neg, nearest = jax.lax.top_k(-pick, k)  # [M, k]
     within = (-neg <= radius**2) & gt_mask[:, None]
     m = jnp.arange(gt_center.shape[0])[:, None]
     chosen = jnp.zeros(d2.shape, bool).at[m, nearest].set(within)
@@ -143,13 +160,14 @@ def loss_fn(outputs, batch, occlusion_limit, config):
     include = gt_valid & (batch.gt_occlusion <= occlusion_limit)
     loc_valid = outputs.location_valid.astype(bool)
     assign_mask = gt_valid if lc.ignore_excluded else include
-    target, assigned = jax.vmap(assign, (0, 0, 0, 0, None, None))(
-        jax.lax.stop_gradient(outputs.locations),
-        loc_valid,
-        batch.gt_center,
-        assign_mask,
-        lc.assign_k,
-        lc.assign_radius_m,
+    locations = jax.lax.stop_gradient(outputs.locations)
+    inside = None
+    if lc.assign_inside_box:
+        inside = jax.vmap(inside_boxes, (0, 0, 0, 0, None))(
+            locations, batch.gt_center, batch.gt_rotation, batch.gt_size, lc.assign_box_margin_m
+        )
+    target, assigned = jax.vmap(assign, (0, 0, 0, 0, None, None, 0))(
+        locations, loc_valid, batch.gt_center, assign_mask, lc.assign_k, lc.assign_radius_m, inside
     )
     positive = assigned & _take(include, target)
     ignored = assigned & ~positive

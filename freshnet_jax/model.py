@@ -124,6 +124,10 @@ def default_model_config() -> ml_collections.ConfigDict:
         focal_gamma=2.0,
         assign_k=4,
         assign_radius_m=0.12,
+        # Only locations inside the label's box (grown by the margin) are the fruit's positives,
+        # the k nearest of all where none is (`losses.assign`).
+        assign_inside_box=False,
+        assign_box_margin_m=0.005,
         ignore_excluded=True,  # locations of fruits over the occlusion limit: no objectness.
         refine_box_weight=1.0,  # model.refine: DIoU and axis loss of the refined boxes.
         refine_axis_weight=1.0,

@@ -41,14 +41,19 @@ def test_axis_loss_variants():
         losses.axis_loss(a, b, "sin")
 
 
-def assign_reference(locations, loc_valid, centers, mask, k, radius):
+def assign_reference(locations, loc_valid, centers, mask, k, radius, inside=None):
     q = len(locations)
     best = np.full(q, np.inf)
     target = np.zeros(q, int)
     for m in np.flatnonzero(mask):
         d = np.linalg.norm(locations - centers[m], axis=1)
         d[~loc_valid] = np.inf
-        for i in np.argsort(d, kind="stable")[:k]:
+        pick = d.copy()
+        if inside is not None and np.any(inside[m] & loc_valid):
+            pick[~inside[m]] = np.inf
+        for i in np.argsort(pick, kind="stable")[:k]:
+            if not np.isfinite(pick[i]):
+                continue
             if d[i] <= radius and d[i] < best[i]:
                 best[i], target[i] = d[i], m
     return target, np.isfinite(best)
@@ -68,6 +73,41 @@ def test_assign_picks_k_nearest_locations(seed):
     np.testing.assert_array_equal(positive, want_positive)
     np.testing.assert_array_equal(np.asarray(target)[want_positive], want_target[want_positive])
     assert positive.sum() > 10 and not positive[~loc_valid].any()
+
+
+def test_assign_inside_boxes_against_a_loop():
+    """Boxes of random orientation and sizes: a fruit takes its nearest locations inside its box
+    (fewer than k if fewer are), the k nearest of all when none is inside."""
+    held = []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        locations = rng.uniform(0, 1, (300, 3))
+        loc_valid = rng.uniform(size=300) < 0.9
+        centers = rng.uniform(0, 1, (6, 3))
+        sizes = rng.uniform(0.1, 0.3, (6, 3))
+        rotations = rotation_from_axis(rng.normal(size=(6, 3)))
+        sizes[5] = 0.001  # holds no location
+        mask = np.array([True, True, True, False, True, True])
+        inside = np.zeros((6, 300), bool)
+        for m in range(6):
+            local = (locations - centers[m]) @ rotations[m]
+            inside[m] = np.all(np.abs(local) <= sizes[m] / 2 + 0.01, axis=1)
+        got = losses.inside_boxes(jnp.asarray(locations), jnp.asarray(centers),
+                                  jnp.asarray(rotations), jnp.asarray(sizes), 0.01)  # fmt: skip
+        np.testing.assert_array_equal(got, inside)
+        target, positive = losses.assign(
+            jnp.asarray(locations), loc_valid, jnp.asarray(centers), mask, 4, 0.5, jnp.asarray(got)
+        )
+        want_target, want_positive = assign_reference(
+            locations, loc_valid, centers, mask, 4, 0.5, inside
+        )
+        np.testing.assert_array_equal(positive, want_positive)
+        np.testing.assert_array_equal(np.asarray(target)[want_positive], want_target[want_positive])
+        near5 = np.argsort(np.where(loc_valid, np.linalg.norm(locations - centers[5], axis=1), 9))
+        assert positive[near5[:4]].all()  # no location inside: the 4 nearest
+        held += list((inside & loc_valid).sum(axis=1)[mask][:-1])
+    held = np.asarray(held)
+    assert (held == 0).any() and ((held >= 1) & (held < 4)).any() and (held >= 4).any()
 
 
 def make_problem(axis_sign=1.0):
@@ -129,6 +169,11 @@ def test_loss_fn_masks_fruits_over_the_occlusion_limit():
     assert float(loss_bg) > float(loss) + 0.1
     _, m_all = losses.loss_fn(outputs, batch, 1.0, c)
     assert float(m_all["num_positive"]) == 2.0
+    # The fruits' locations lie inside their boxes: inside-box assignment changes nothing here.
+    c.loss.assign_inside_box = True
+    loss_in, m_in = jax.jit(lambda o, b, limit: losses.loss_fn(o, b, limit, c))(outputs, batch, 0.5)
+    assert float(m_in["num_positive"]) == 1.0
+    assert float(loss_in) == pytest.approx(float(loss), rel=1e-6)
 
 
 def test_refine_losses_vanish_at_the_truth_and_respect_the_limit():
