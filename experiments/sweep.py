@@ -6,9 +6,10 @@ freshnet_jax.train); `--config.sweep_index=k` runs member k alone (a cluster job
 `--config.merge=True` then only collects the members' results. Every chunk is a stage
 `train-KEY` (its key covers the training config, the members and the dataset's stage), followed
 by a stage `eval-KEY` holding `rows.jsonl`: each member at every test limit, with bootstrap
-intervals over test images (`config.bootstrap.confidence`) and the F1 and neutral F1 of
-`config.tukey.folds` disjoint folds of the test images (grouped by origin; the same folds for
-every member), the observations of the report's Tukey HSD.
+intervals (`config.bootstrap.confidence`; the test images resampled by their photo or view,
+`orchard.build.origin_unit`) and the F1 and neutral F1 of `config.tukey.folds` disjoint folds of
+the test images (each photo or view whole; the same folds for every member), the observations
+of the report's Tukey HSD.
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ def member_thresholds(train_dir: pathlib.Path, num: int) -> list[float]:
 def evaluate_member(pairs, units, train_set, member, config, threshold: float) -> list[dict]:
     """One model's rows at every test limit (detections scoring >= threshold): metrics,
     bootstrap intervals and fold scores; the constant-axis baseline from `train_set`.
-    units: [images] the origin of each test image (`Sample.origin`), which sets its fold."""
+    units: [images] the photo or view of each test image (`orchard.build.origin_unit`): the
+    bootstrap resamples them (a cluster bootstrap) and the folds keep each one whole."""
     from experiments.analysis import stats
     from freshnet_jax import metrics
     from freshnet_jax.train import constant_axis
@@ -110,7 +112,7 @@ def evaluate_member(pairs, units, train_set, member, config, threshold: float) -
             return metrics.evaluate_records(rs, score_threshold=threshold, constant_axis=axis)
 
         values = statistic(records)
-        reps = stats.bootstrap(records, statistic, int(boot.n_resamples), int(boot.seed))
+        reps = stats.bootstrap(records, statistic, int(boot.n_resamples), int(boot.seed), units)
         intervals = stats.percentile_interval(
             {k: v for k, v in reps.items() if k != "per_bin"}, float(boot.confidence)
         )
@@ -136,11 +138,12 @@ def eval_stage(workdir, config, chunk, dataset_path, train: Stage, test_path=Non
     dataset it trained on)."""
     from freshnet_jax import train as train_lib
     from freshnet_jax.train_state import restore_best_variables
+    from orchard.build import origin_unit
     from orchard.dataset import read_dataset
 
     test_path = dataset_path if test_path is None else test_path
     key = dict(test_limits=list(config.test_limits), bootstrap=config.bootstrap.to_dict(),
-               tukey=config.tukey.to_dict(), test=str(test_path),
+               tukey=config.tukey.to_dict(), resample="photo", test=str(test_path),
                axes=bool(config.get("record_axes", False)))  # fmt: skip
 
     def build(out: pathlib.Path):
@@ -149,7 +152,8 @@ def eval_stage(workdir, config, chunk, dataset_path, train: Stage, test_path=Non
         variables = restore_best_variables(str(train.path))
         thresholds = member_thresholds(train.path, len(chunk))
         rows = []
-        units = [s.origin or s.id for s in dataset.split("test")]  # predict's image order
+        # The photo or view of each test image, in predict's order: the resampling and fold unit.
+        units = [origin_unit(s.origin) or s.id for s in dataset.split("test")]
         for member, var, t in zip(chunk, variables, thresholds, strict=True):
             pairs = train_lib.predict(var, cfg, dataset, "test")
             rows += evaluate_member(pairs, units, train_set, member, config, t)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import re
 import time
 
 import jax.numpy as jnp
@@ -153,6 +154,15 @@ def _full_depth(splat, camera: Camera, sd, mode: str, labels_config) -> np.ndarr
         return sd.depth
     depth, _ = _render_depth(splat, camera, mode)
     return np.where(depth > 0, depth, np.inf)
+
+
+PATCH_SUFFIX = re.compile(r"_p\d{2,}$")
+
+
+def origin_unit(origin: str) -> str:
+    """The photo (or view) a sample comes from: its `Sample.origin` without the patch suffix
+    (`_photo_cameras`), so that overlapping patches of one photo count as one unit."""
+    return PATCH_SUFFIX.sub("", origin)
 
 
 def _photo_cameras(camera: Camera, patches) -> list[tuple[str, Camera, tuple]]:

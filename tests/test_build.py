@@ -110,6 +110,17 @@ def test_build_original_gives_the_labels_the_photo_or_its_patch(
         np.testing.assert_array_equal(image, want)
 
 
+def test_origin_unit_is_the_photo_of_every_patch():
+    cam = types.SimpleNamespace(K=np.diag([100.0, 100.0, 1.0]), cam_from_world=np.eye(4),
+                                width=300, height=200)  # fmt: skip
+    patches = types.SimpleNamespace(rows=2, cols=3, size=120)
+    suffixes = [sfx for sfx, _, _ in build._photo_cameras(cam, patches)]
+    assert len(suffixes) == 6
+    assert {build.origin_unit(f"DSC_0012.JPG{sfx}") for sfx in suffixes} == {"DSC_0012.JPG"}
+    assert build.origin_unit("tree 3 view 7") == "tree 3 view 7"
+    assert build.origin_unit("p_p2.jpg") == "p_p2.jpg"  # not a patch suffix
+
+
 @pytest.mark.slow
 def test_build_on_the_mesh_splat(smoke_orchard, tmp_path):
     """The whole build on the smoke orchard's near-perfect mesh splat: both datasets, split by

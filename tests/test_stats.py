@@ -65,6 +65,19 @@ def test_bootstrap_of_metric_records_is_exact_on_identical_images():
     assert np.isnan(high[1])
 
 
+def test_cluster_bootstrap_draws_whole_units():
+    """Three copies of one photo's score and one other photo: drawing photos, a replicate's
+    mean is 1 (a, a), 2 (a and b) or 5 (b, b), never what drawing the four images would give."""
+    samples, units = [1.0, 1.0, 1.0, 5.0], ["a", "a", "a", "b"]
+    reps = stats.bootstrap(samples, np.mean, n_resamples=400, seed=0, units=units)
+    assert set(np.round(reps, 9)) == {1.0, 2.0, 5.0}
+    np.testing.assert_array_equal(reps, stats.bootstrap(samples, np.mean, 400, 0, units))
+    plain = stats.bootstrap(samples, np.mean, n_resamples=400, seed=0)
+    assert len(set(np.round(plain, 9))) > 3
+    with pytest.raises(ValueError, match="3 units for 4 samples"):
+        stats.bootstrap(samples, np.mean, 400, 0, units[:3])
+
+
 def test_folds_keep_a_unit_together_and_deal_units_evenly():
     units = ["p0", "p0", "p1", "p2", "p2", "p2", "p3", "p4", "p5", "p6"]
     fold = stats.fold_indices(units, folds=3, seed=0)

@@ -36,15 +36,26 @@ def bootstrap(
     statistic: Callable,
     n_resamples: int = 1000,
     seed: int = 0,
+    units: Sequence | None = None,
 ) -> object:
     """Bootstrap replicates of `statistic` over `samples` resampled with replacement.
 
     samples: a sequence (e.g. per-image `freshnet_jax.metrics.ImageRecord`s) or an array whose
     first axis is resampled. statistic: resampled samples -> a number, an array, or a (nested)
-    dict of those. Returns the same structure with each leaf stacked to [n_resamples, ...]
-    (non-numeric leaves are dropped).
+    dict of those. units: optional [n] the unit of each sample (e.g. the photo of overlapping
+    patches): the units are resampled, each drawn unit bringing all its samples (a cluster
+    bootstrap), since samples of one unit are not independent. Returns the same structure with
+    each leaf stacked to [n_resamples, ...] (non-numeric leaves are dropped).
     """
-    idx = resample_indices(len(samples), n_resamples, seed)
+    if units is None:
+        idx = resample_indices(len(samples), n_resamples, seed)
+    else:
+        if len(units) != len(samples):
+            raise ValueError(f"bootstrap: {len(units)} units for {len(samples)} samples")
+        _, unit_of = np.unique(np.asarray([str(u) for u in units]), return_inverse=True)
+        members = [np.flatnonzero(unit_of == u) for u in range(unit_of.max() + 1)]
+        drawn = resample_indices(len(members), n_resamples, seed)
+        idx = [np.concatenate([members[u] for u in row]) for row in drawn]
     if isinstance(samples, np.ndarray):
         draws = [statistic(samples[i]) for i in idx]
     else:
