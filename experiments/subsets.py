@@ -39,7 +39,7 @@ def subset_stage(workdir, config, kind, fraction, seed, prepared, reference: int
     from orchard.dataset_sampling import mix, subsample
 
     limit = float(config.train_limit)
-    key = dict(kind=kind, fraction=float(fraction), seed=int(seed), limit=limit)
+    key = dict(kind=kind, fraction=float(fraction), seed=int(seed), limit=limit, val="original")
     original_path, datasets = prepared["original"]
     rendered_path, _ = prepared["rendered_full"]
 
@@ -54,8 +54,11 @@ def subset_stage(workdir, config, kind, fraction, seed, prepared, reference: int
             mix(original, rendered, out / "dataset", f, reference_labels=reference,
                 seed=int(seed), max_occlusion=limit)  # fmt: skip
         else:
+            # Every kind picks its checkpoint and threshold on the original val photos, the
+            # domain all of them are tested on (as `mix` does by default).
             subsample(original if kind == "original" else rendered, out / "dataset", f,
-                      reference_labels=reference, seed=int(seed), max_occlusion=limit)  # fmt: skip
+                      reference_labels=reference, seed=int(seed), max_occlusion=limit,
+                      eval_dataset=None if kind == "original" else original)  # fmt: skip
         labels = read_dataset(out / "dataset").num_labels("train", limit)
         return dict(train_labels=labels, fraction=f)
 

@@ -74,9 +74,11 @@ def subsample(
     seed: int = 0,
     max_occlusion: float | None = None,
     name: str | None = None,
+    eval_dataset=None,
 ) -> Dataset:
     """Writes a copy of `dataset` whose train split is a seeded random subset holding
-    `fraction * reference_labels` labels (occlusion <= max_occlusion); val/test whole.
+    `fraction * reference_labels` labels (occlusion <= max_occlusion); val/test whole, or taken
+    from `eval_dataset`.
 
     Args:
       dataset: a `Dataset` or its folder.
@@ -86,6 +88,10 @@ def subsample(
         None: this dataset's own (right when `dataset` is the original one).
       seed: the draw order's seed. max_occlusion: the limit labels are counted at (None: all).
       name: the new dataset's name (default: parent name + "-x{fraction}").
+      eval_dataset: optional `Dataset` (or folder) split by the same trees whose val/test
+        splits replace this one's, e.g. the original photos for a rendered subset, so that it
+        picks its checkpoint and threshold on the domain it is tested on. The result is then
+        'mixed' and its ids "<source>-ID" as in `mix`.
     Returns: the new dataset, read back.
     """
     dataset = _open(dataset)
@@ -107,12 +113,26 @@ def subsample(
     )
     name = name or f"{dataset.info['name']}-x{fraction:g}"
     info = dataset.info
-    with DatasetWriter(
-        out_path, name, info["source"], info.get("config"), info["trees"], provenance
-    ) as writer:
-        for s in dataset.samples:
-            if s.split != TRAIN or s.id in keep:
-                writer.add_from(dataset, s)
+    if eval_dataset is None:
+        with DatasetWriter(
+            out_path, name, info["source"], info.get("config"), info["trees"], provenance
+        ) as writer:
+            for s in dataset.samples:
+                if s.split != TRAIN or s.id in keep:
+                    writer.add_from(dataset, s)
+        return read_dataset(out_path)
+    evaluation = _open(eval_dataset)
+    trees = _merged_trees(evaluation, dataset)
+    train_role, eval_role = info["source"], evaluation.info["source"]
+    provenance.update(eval_source=eval_role)
+    provenance["parents"].append(_parent(eval_role, evaluation))
+    config = {train_role: info.get("config"), f"eval_{eval_role}": evaluation.info.get("config")}
+    with DatasetWriter(out_path, name, "mixed", config, trees, provenance) as writer:
+        for s in chosen:
+            writer.add_from(dataset, s, f"{train_role}-{s.id}")
+        for s in evaluation.samples:
+            if s.split != TRAIN:
+                writer.add_from(evaluation, s, f"{eval_role}-{s.id}")
     return read_dataset(out_path)
 
 

@@ -72,6 +72,24 @@ def test_subsample_reaches_the_target_deterministically(parents, tmp_path):
     assert os.path.samefile(sub.path / s.image, rend.path / rend.sample(s.id).image)
 
 
+def test_subsample_with_the_original_val_and_test_splits(parents, tmp_path):
+    """A rendered subset evaluated on photos: the same train draw as without eval_dataset, the
+    original's val/test samples, 'mixed', ids prefixed by their source."""
+    orig, rend = parents
+    ref = orig.num_labels("train", LIMIT)
+    plain = subsample(rend, tmp_path / "a", 0.5, ref, seed=3, max_occlusion=LIMIT)
+    sub = subsample(rend, tmp_path / "b", 0.5, ref, seed=3, max_occlusion=LIMIT, eval_dataset=orig)
+    assert [s.id for s in sub.split("train")] == [f"rendered-{s.id}" for s in plain.split("train")]
+    want = [f"original-{s.id}" for s in orig.samples if s.split != "train"]
+    assert [s.id for s in sub.samples if s.split != "train"] == want
+    assert {s.source for s in sub.samples if s.split != "train"} == {"original"}
+    assert sub.info["source"] == "mixed"
+    p = sub.info["provenance"]
+    assert p["eval_source"] == "original" and [q["role"] for q in p["parents"]] == [
+        "rendered", "original"
+    ]  # fmt: skip
+
+
 def test_subsample_sets_are_nested_and_bounded(parents, tmp_path):
     orig, _ = parents
     small = subsample(orig, tmp_path / "s", 0.25, seed=0, max_occlusion=LIMIT)
