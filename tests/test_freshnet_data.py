@@ -282,6 +282,11 @@ def test_augment_jitter_and_brightness():
     gain = out["image"] / np.maximum(sample["image"], 1e-6)
     ok = sample["image"] > 0.1
     assert np.ptp(gain[ok & (out["image"] < 0.99)]) < 1e-4
+    g = float(np.median(gain[ok & (out["image"] < 0.99)]))
+    assert 0.8 <= g <= 1.2 and abs(g - 1.0) > 1e-3  # a real gain within brightness = 0.2
+    # The points' colours take the same gain as the image.
+    want = np.clip(sample["points"][:, 3:] * g, 0.0, 1.0)
+    np.testing.assert_allclose(out["points"][:, 3:], want, atol=1e-4)
     np.testing.assert_array_equal(out["gt_center"], sample["gt_center"])
 
 

@@ -158,6 +158,11 @@ def test_loss_fn_masks_fruits_over_the_occlusion_limit():
     c = loss_config()
     loss, m = jax.jit(lambda o, b, limit: losses.loss_fn(o, b, limit, c))(outputs, batch, 0.5)
     assert float(m["num_positive"]) == 1.0  # one fruit per sample is within the limit.
+    # Objectness logits 0 (p = 1/2), alpha 0.25, gamma 2: a positive costs 0.25 (1/2)^2 ln 2, a
+    # background location 0.75 (1/2)^2 ln 2; 2 positives, 6 background, 2 ignored, over 2.
+    focal = (2 * 0.25 + 6 * 0.75) * 0.25 * np.log(2.0) / 2
+    assert float(m["loss/objectness"]) == pytest.approx(focal, rel=1e-6)
+    assert float(loss) == pytest.approx(focal, rel=1e-6)
     assert float(m["loss/box"]) == pytest.approx(0.0, abs=1e-5)
     assert float(m["loss/axis"]) == pytest.approx(0.0, abs=1e-6)
     # Objectness at the excluded fruit's location is ignored; at background it counts.

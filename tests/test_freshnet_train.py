@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from configs import train_freshnet
-from freshnet_jax import model, postprocess, train
+from freshnet_jax import metrics, model, postprocess, train
 from freshnet_jax.geometry import box_truncation, pitch_yaw_from_axis, rotation_from_axis
 from freshnet_jax.train_state import (
     TrainState,
@@ -287,15 +287,16 @@ def test_smoke_writes_test_metrics(smoke_run, sphere_dataset):
     assert all(np.isfinite(r["train/loss"]) for r in rows if "train/loss" in r)
     # The test runs at the threshold that maximised neutral F1 on validation at the best step.
     (at_best,) = [r for r in rows if r["step"] == written["best_step"] and "eval/f1" in r]
-    if at_best["eval/best_neutral_f1"] > 0:  # else no true positive: the default threshold
+    if at_best["eval/best_neutral_f1"] > 0:
         assert at_best["eval/score_threshold"] == at_best["eval/best_neutral_threshold"]
-        assert written["score_threshold"] == pytest.approx(at_best["eval/score_threshold"])
+    else:  # no true positive on validation: nothing to tune, the default threshold
+        assert at_best["eval/score_threshold"] == metrics.DEFAULT_SCORE_THRESHOLD
+    assert written["score_threshold"] == pytest.approx(at_best["eval/score_threshold"])
     # predict() with the restored best variables reproduces the test evaluation.
     config = smoke_config(sphere_dataset)
     best = restore_best_variables(workdir)
     images = train.predict(best[0], config, read_dataset(sphere_dataset), "test")
     assert len(images) == 4
-    from freshnet_jax import metrics
 
     again = metrics.evaluate(
         images, config.test_occlusion_limit, score_threshold=written["score_threshold"],

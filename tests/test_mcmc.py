@@ -114,8 +114,10 @@ def test_sample_proportional():
     expected = 200_000 * w / w.sum()
     chi2 = np.sum((counts[w > 0] - expected[w > 0]) ** 2 / expected[w > 0])
     assert chi2 < 199 + 5 * math.sqrt(2 * 199)  # 199 degrees of freedom, ~5 sigma
-    zeros = mcmc.sample_proportional(jax.random.key(1), jnp.zeros(10).at[4].set(0.0), 5)
-    assert zeros.shape == (5,) and zeros.dtype == jnp.int32 and np.all((zeros >= 0) & (zeros < 10))
+    one = mcmc.sample_proportional(jax.random.key(1), jnp.zeros(10).at[4].set(1.0), 5)
+    assert one.shape == (5,) and one.dtype == jnp.int32 and np.all(np.asarray(one) == 4)
+    zeros = mcmc.sample_proportional(jax.random.key(1), jnp.zeros(10), 5)
+    np.testing.assert_array_equal(zeros, np.zeros(5))  # all zero: argmax, i.e. index 0
 
 
 def _numpy(g):
@@ -200,6 +202,30 @@ def test_noise_leaves_opaque_gaussians_in_place():
     dead = dataclasses.replace(g, alive=jnp.array([True, False]))
     new = mcmc.inject_noise(dead, 1.6e-4, jax.random.key(0))
     np.testing.assert_array_equal(np.asarray(new.means[1]), np.asarray(g.means[1]))
+
+
+def test_noise_is_the_gated_covariance_times_a_normal_draw():
+    """delta = lr noise_lr sigmoid(-100 (o - 0.005)) Sigma eps with Sigma = R diag(s^2) R^T (R
+    from scipy's quaternion, xyzw order), eps the normal draw of the same key."""
+    from scipy.spatial.transform import Rotation
+
+    quats = np.array([[0.8, 0.2, -0.4, 0.4], [0.3, -0.5, 0.1, 0.8]])
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    scales = np.array([[0.05, 0.01, 0.02], [0.03, 0.06, 0.004]])
+    opac = np.array([0.001, 0.02])
+    g = gaussians_lib.from_activated(
+        means=np.zeros((2, 3)), quats=quats, scales=scales, opacities=opac,
+        sh=np.zeros((2, 1, 3)), alive=np.ones(2, bool),
+    )  # fmt: skip
+    key = jax.random.key(3)
+    new = mcmc.inject_noise(g, 1.6e-4, key, noise_lr=5e5, min_opacity=0.005)
+    eps = np.asarray(jax.random.normal(key, (2, 3), jnp.float32), np.float64)
+    for i in range(2):
+        r = Rotation.from_quat(quats[i, [1, 2, 3, 0]]).as_matrix()
+        sigma = r @ np.diag(scales[i] ** 2) @ r.T
+        gate = 1.0 / (1.0 + np.exp(100.0 * (opac[i] - 0.005)))
+        want = 1.6e-4 * 5e5 * gate * sigma @ eps[i]
+        np.testing.assert_allclose(np.asarray(new.means[i]), want, rtol=1e-4, atol=1e-9)
 
 
 def test_regularisers_count_alive_only():

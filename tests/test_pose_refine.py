@@ -44,16 +44,25 @@ def test_so3_exp_matches_scipy_and_is_orthonormal():
 
 
 def test_so3_exp_gradient_is_continuous_at_the_taylor_switch():
-    """The Taylor branch (|omega|^2 < 1e-12) and Rodrigues agree in value and gradient."""
+    """The Taylor branch (|omega|^2 < 1e-8, |omega| < 1e-4) and Rodrigues agree, in value and
+    gradient, with float64 central differences of scipy's rotation on both sides."""
+    weights = np.arange(9.0).reshape(3, 3)
 
     def loss(w):
-        return jnp.sum(pose_refine.so3_exp(w) * jnp.arange(9.0).reshape(3, 3))
+        return jnp.sum(pose_refine.so3_exp(w) * jnp.asarray(weights, jnp.float32))
 
-    axis = jnp.asarray([0.6, -0.48, 0.64])
-    below, above = jax.grad(loss)(0.9e-6 * axis), jax.grad(loss)(1.1e-6 * axis)
-    assert np.all(np.isfinite(below)) and np.all(np.isfinite(above))
-    np.testing.assert_allclose(below, above, atol=1e-4)
-    np.testing.assert_allclose(below, jax.grad(loss)(jnp.zeros(3)), atol=1e-4)
+    def reference_grad(w, h=1e-7):
+        f = lambda v: np.sum(Rotation.from_rotvec(v).as_matrix() * weights)  # noqa: E731
+        return np.array([(f(w + h * e) - f(w - h * e)) / (2 * h) for e in np.eye(3)])
+
+    axis = np.array([0.6, -0.48, 0.64])
+    grads = {}
+    for scale in (0.99e-4, 1.01e-4, 0.0):
+        w = scale * axis
+        got = np.asarray(jax.grad(loss)(jnp.asarray(w, jnp.float32)), np.float64)
+        np.testing.assert_allclose(got, reference_grad(w), atol=2e-5)
+        grads[scale] = got
+    np.testing.assert_allclose(grads[0.99e-4], grads[1.01e-4], atol=2e-5)
 
 
 def test_apply_correction():

@@ -141,3 +141,35 @@ def test_fractions_that_cap_alike_make_one_subset(monkeypatch):
     assert mixed == [1.0, pytest.approx(2 * 62 * 0.98 / 100)]
     assert sorted({f for k, f, _ in made if k == "rendered"}) == [pytest.approx(0.62 * 0.98)]
     assert len(made) == 2 * (2 + 1 + 2) and len(members) == len(made) == len(roles)
+
+
+def test_evaluate_member_rows_are_the_metrics_of_their_limit():
+    """Four copies of a hand-made image from three photos: each row's metrics are
+    metrics.evaluate's at its limit, identical images give zero-width intervals, and every fold
+    scores what one image scores."""
+    import types
+
+    import numpy as np
+
+    from freshnet_jax import metrics
+    from tests.test_metrics import hand_image
+
+    pred, labels = hand_image()
+    pairs, units = [(pred, labels)] * 4, ["a.jpg", "a.jpg", "b.jpg", "c.jpg"]
+    train_set = types.SimpleNamespace(
+        path="train", split=lambda name: [0, 1], labels=lambda s, limit: labels
+    )
+    config = occlusion_sweep.get_config("smoke")
+    config.test_limits = (1.0, 0.85)
+    member = dict(source="rendered", role="rendered", train_limit=0.85, seed=0)
+    rows = sweep.evaluate_member(pairs, units, train_set, member, config, threshold=0.5)
+    assert [r["test_limit"] for r in rows] == [1.0, 0.85]
+    axis = labels.axis.sum(0) / np.linalg.norm(labels.axis.sum(0))
+    for row in rows:
+        want = metrics.evaluate(pairs, row["test_limit"], score_threshold=0.5, constant_axis=axis)
+        for k in ("f1", "neutral_f1", "precision", "recall", "position_error_mm"):
+            assert row["metrics"][k] == pytest.approx(want[k], rel=1e-9), k
+        low, high = row["intervals"]["neutral_f1"]
+        assert low == pytest.approx(high) == pytest.approx(want["neutral_f1"])
+        one = metrics.evaluate(pairs[:1], row["test_limit"], score_threshold=0.5)
+        np.testing.assert_allclose(row["folds"]["neutral_f1"], [one["neutral_f1"]] * 3)
