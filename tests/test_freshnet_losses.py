@@ -283,8 +283,11 @@ def test_refine_proposals_are_noisy_label_centres():
     c.model.refine.update(enabled=True, max_proposals=1, proposal_noise_m=0.01)
     p = losses.refine_proposals(batch, jax.random.key(0), c)
     assert p.shape == (2, 1, 3)
-    d = np.asarray(p) - batch.gt_center[:, :1]
-    assert 0.0 < np.abs(d).max() < 0.05
+    # The noise is N(0, proposal_noise_m) per coordinate: over 4,096 draws its std is 0.01.
+    keys = jax.random.split(jax.random.key(1), 4096)
+    draws = jax.vmap(lambda k: losses.refine_proposals(batch, k, c))(keys)
+    d = np.asarray(draws) - batch.gt_center[None, :, :1]
+    assert np.std(d) == pytest.approx(0.01, rel=0.03) and abs(np.mean(d)) < 5e-4
 
 
 def test_loss_fn_axis_variants():
