@@ -82,7 +82,13 @@ def test_occluder_hides_the_calyx_and_part_of_the_fruit():
     depth[45:, :] = np.minimum(depth[45:, :], 0.5)  # something in front of the lower half
     lab = labels.image_labels(_fruits(), CAM, occlusion.SceneDepth(depth, None), _paper())
     assert not lab.calyx_visible[0]  # calyx pixel row 47
-    assert 0.4 < lab.occlusion[0] < 0.7
+    # Exactly the share of the fruit's silhouette (its points' z-buffer) in rows 45 and below.
+    fruits = _fruits()
+    pts = fruits.points[0] @ POSE[:3, :3].T + POSE[:3, 3]
+    (sil,) = occlusion.point_silhouettes([pts], K, CAM.width, CAM.height, _paper())
+    rows = sil.y0 + np.nonzero(sil.mask)[0]
+    assert lab.occlusion[0] == pytest.approx(np.mean(rows >= 45), abs=1e-12)
+    assert 0.4 < lab.occlusion[0] < 0.7 and lab.fruit_px[0] == len(rows)
 
 
 def test_patch_labels_are_the_photo_labels_shifted():

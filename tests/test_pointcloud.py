@@ -3,6 +3,9 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.integrate
+import scipy.stats
+from scipy.spatial.transform import Rotation
 
 from gsplat_jax import camera, pointcloud
 from gsplat_jax import gaussians as gaussians_lib
@@ -44,15 +47,25 @@ def test_points_follow_their_gaussians():
     assert cloud.points.shape == (4000, 3) and cloud.colors.shape == (4000, 3)
     counts = pointcloud.allocate_counts(pointcloud.gaussian_weights(g), 4000)
     np.testing.assert_array_equal(np.bincount(cloud.gaussian_ids, minlength=4), counts)
-    rot = pointcloud.quat_to_rotmat(np.asarray(g.quats))
-    scales = np.exp(np.asarray(g.log_scales))
+    # The rotation from scipy (xyzw order), not the module's own quat_to_rotmat.
+    quats = np.asarray(g.quats, np.float64)
+    rot = Rotation.from_quat(quats[:, [1, 2, 3, 0]]).as_matrix()
+    scales = np.exp(np.asarray(g.log_scales, np.float64))
+    # Each coordinate of a standard normal truncated to r <= 2 in 3D has variance
+    # E[r^2 | r <= 2] / 3.
+    chi = scipy.stats.chi(3)
+    var = scipy.integrate.quad(lambda r: r * r * chi.pdf(r), 0, 2)[0] / chi.cdf(2) / 3
     for i in (0, 1):
-        local = (cloud.points[cloud.gaussian_ids == i] - np.asarray(g.means[i])) @ rot[i]
+        pts = cloud.points[cloud.gaussian_ids == i] - np.asarray(g.means[i])
+        local = pts @ rot[i]
         maha = np.linalg.norm(local / scales[i], axis=1)
         assert maha.max() <= 2.0 + 1e-3
         # Truncated chi(3): P(r <= 1 | r <= 2) = 0.1987 / 0.7385.
         assert abs(np.mean(maha <= 1.0) - 0.2691) < 0.04
         np.testing.assert_allclose(local.mean(0) / scales[i], 0, atol=0.1)
+        want = var * rot[i] @ np.diag(scales[i] ** 2) @ rot[i].T  # the world covariance
+        got = np.cov(pts.T)
+        np.testing.assert_allclose(got, want, atol=0.05 * np.abs(want).max())
     assert np.allclose(cloud.colors[cloud.gaussian_ids == 1], [0, 1, 0], atol=1e-6)
 
 
