@@ -326,3 +326,11 @@ def test_init_modes(tiny_scene):
     with pytest.raises(ValueError, match="config.init must be one of"):
         config = train_config(tiny_scene.root, init="mesh")
         train.init_gaussians(config, train.load_scene(config), 1.0, jax.random.key(0))
+
+
+def test_sh_mask_raises_the_degree_every_interval():
+    """Degree d has (d + 1)^2 bases: 1 until step 1,000, 4 from it, all 16 from 3,000 on."""
+    counts = [int(train.sh_mask(s, 1000, 3, 16).sum()) for s in (0, 999, 1000, 2500, 3000, 5000)]
+    assert counts == [1, 1, 4, 9, 16, 16]
+    np.testing.assert_array_equal(train.sh_mask(1000, 1000, 3, 16)[:5], [1, 1, 1, 1, 0])
+    assert int(train.sh_mask(10, 0, 1, 4).sum()) == 4  # interval 0: the top degree at once
