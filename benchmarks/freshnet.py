@@ -105,7 +105,13 @@ def main():
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--workdir", default=None, help="default: a temporary folder")
     parser.add_argument("--stop-at-step", type=int, default=None, help="needs --workdir")
-    parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        action="extend",
+        default=[],
+        help="config overrides: a.b=value (repeatable)",
+    )
     args = parser.parse_args()
     if not args.dataset:
         raise SystemExit(BUILD_HINT)
@@ -149,8 +155,9 @@ def main():
             print(f"  reached on validation: {name:26s} {when}")
     sps = result["samples_per_second"]  # None when a resumed run had no step left to take
     rate = "n/a (no step taken in this run)" if sps is None else f"{sps:.1f} samples/s"
-    print(f"\nthroughput {rate} (x{len(result['members'])} models), "
-          f"{result['steps']} steps, wall {wall:.0f} s")  # fmt: skip
+    print(f"\nthroughput {rate} (x{len(result['members'])} models; this call), "
+          f"{result['steps']} steps, wall {wall:.0f} s (this call; the times to the targets "
+          "above count from the run's start, resumes included)")  # fmt: skip
 
 
 if __name__ == "__main__":

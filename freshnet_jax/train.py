@@ -357,6 +357,19 @@ def _write_test_metrics(folder: str, members: list[dict]) -> None:
     atomic.write_json(os.path.join(folder, "test_metrics.json"), doc, indent=2, sort_keys=True)
 
 
+def _last_wall_seconds(path: str) -> float:
+    """The largest train/ or eval/ wall_seconds of the rows in metrics.jsonl `path` (0 if
+    none): where a resumed run's clock goes on."""
+    if not os.path.exists(path):
+        return 0.0
+    walls = [0.0]
+    with open(path) as f:
+        for line in f:
+            row = json.loads(line)
+            walls += [float(v) for k, v in row.items() if k.endswith("/wall_seconds")]
+    return max(walls)
+
+
 def train_and_evaluate(
     config: ml_collections.ConfigDict, workdir: str, stop_at_step: int | None = None
 ) -> dict:
@@ -367,7 +380,9 @@ def train_and_evaluate(
     eval/test_metrics.json dict), and always 'members' (one test dict per member), 'steps' and
     'samples_per_second' (training samples per second, data loading included, the compiling
     first step and the evaluations excluded). A run stopped early has no test metrics yet
-    ('members' is empty and nothing is written to eval/).
+    ('members' is empty and nothing is written to eval/). The wall seconds of metrics.jsonl
+    count from the run's start, resumes included (a resumed run goes on from its last row's);
+    'samples_per_second' is of this call alone.
     """
     if not config.dataset:
         raise ValueError("config.dataset is empty: set --config.dataset=PATH (a dataset folder)")
@@ -413,11 +428,13 @@ def train_and_evaluate(
 
     writer = MetricsWriter(os.path.join(workdir, "metrics.jsonl"), enabled=_is_writer())
     writer.truncate_after(int(state.step))
+    # Wall seconds count from the run's start across resumes: on from the last row kept.
+    offset = _last_wall_seconds(writer.path) if restored is not None else 0.0
     last = config.max_steps if stop_at_step is None else min(stop_at_step, config.max_steps)
     step = int(state.step)
     bar, meter, shown = ProgressBar(last, start=step, enabled=_is_writer()), _Throughput(bs), {}
     batch_iter = train_batches(dataset, config, step)
-    t_run, in_flight = time.perf_counter(), None
+    t_run, in_flight = time.perf_counter() - offset, None
     while step < last:
         batch = _shard_batch(next(batch_iter), mesh)
         state, out = train_step(state, limits, batch)  # dispatched; runs while we go on
