@@ -153,7 +153,13 @@ def main():
     parser.add_argument("--margin-m", type=float, default=0.005)
     parser.add_argument("--truncation-limits", default="1,0.5", help="comma-separated")
     parser.add_argument("--variant", default="default", choices=("default", "smoke", "paper"))
-    parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        action="extend",
+        default=[],
+        help="config overrides: a.b=value (repeatable)",
+    )
     args = parser.parse_args()
     logging.set_verbosity(logging.WARNING)
     config = train_freshnet.get_config(args.variant)

@@ -83,7 +83,13 @@ def main() -> None:
         default="ED,MD,SD",
         help="depths of the depth test to compare (labels.depth_mode)",
     )
-    p.add_argument("--set", nargs="*", default=[], help="build config overrides: a.b=value")
+    p.add_argument(
+        "--set",
+        nargs="*",
+        action="extend",
+        default=[],
+        help="build config overrides: a.b=value (repeatable)",
+    )
     args = p.parse_args()
     orchard_dir = pathlib.Path(args.orchard)
     config = build.default_config()
@@ -133,8 +139,11 @@ def main() -> None:
         variant += "" if visibility == "depth" else f"/{visibility}"
         variant += "" if depth_mode == "ED" else f"/{depth_mode}"
         variant += "/colour" if colour else ""
-        sd0 = occlusion.scene_depth(splat, cams[0], cfg, fruits.owner, image=images[0])
-        labels.image_labels(fruits, cams[0], sd0, cfg)  # warm-up
+        # Warm-up: every photo once untimed, since the renders compile a program per buffer
+        # size a photo needs (~4 s each), which the timed pass would otherwise count.
+        for cam, image in zip(cams, images, strict=True):
+            sd = occlusion.scene_depth(splat, cam, cfg, fruits.owner, image=image)
+            labels.image_labels(fruits, cam, sd, cfg)
         keys = ("method", "silhouette", "visibility", "depth_mode", "colour_refine")
         is_default = all(cfg[k] == config.labels[k] for k in keys)
         est, tru, count, t0 = [], [], 0, time.perf_counter()

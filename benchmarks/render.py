@@ -25,6 +25,7 @@ import numpy as np
 
 from gsplat_jax import rasterization
 from gsplat_jax.camera import scale_intrinsics
+from gsplat_jax.io import atomic
 from gsplat_jax.rendering import fastest_tile_size
 
 GARDEN = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "test_garden.npz"
@@ -139,7 +140,9 @@ def main():
           f"{rss:.2f} GiB process RSS")  # fmt: skip
     if args.out is not None:
         bgr = (np.clip(r["image"], 0.0, 1.0)[..., ::-1] * 255.0 + 0.5).astype(np.uint8)
-        cv2.imwrite(str(args.out), bgr)
+        with atomic.writing(args.out, suffix=args.out.suffix) as tmp:
+            if not cv2.imwrite(str(tmp), bgr):
+                raise SystemExit(f"{args.out}: could not write the image (folder? extension?)")
         print(f"  wrote {args.out}")
     if args.no_scaling:
         return

@@ -16,6 +16,7 @@ resolution.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 import tempfile
 import time
@@ -30,6 +31,7 @@ from benchmarks import parse_sets
 from configs import train_splat
 from gsplat_jax import train
 from gsplat_jax.io import scene_extent
+from gsplat_jax.strategy import mcmc
 from gsplat_jax.train_state import capacity_of, checkpoint_manager
 
 BUST = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "bust"
@@ -73,9 +75,13 @@ def step_breakdown(config, workdir: Path) -> str:
 
         return jax.grad(l1)(params)
 
-    whole = _median_seconds(lambda k: step(state, *view(k)))
+    # One step later: a checkpoint's step (a multiple of 100) is one where MCMC relocates and
+    # grows, which the 99 steps after it do not.
+    probe = dataclasses.replace(state, step=state.step + 1)
+    assert not bool(mcmc.refine_due(train.mcmc_config(config), probe.step))
+    whole = _median_seconds(lambda k: step(probe, *view(k)))
     render = _median_seconds(lambda k: render_grads(state.params, *view(k)))
-    return (f"step {int(state.step)}, {int(jnp.sum(state.alive))} Gaussians in "
+    return (f"step {int(probe.step)}, {int(jnp.sum(state.alive))} Gaussians in "
             f"{capacity_of(state)} slots: whole step {whole:.3f} s, render forward+backward "
             f"{render:.3f} s (the rest {1 - render / whole:.0%} of a step)")  # fmt: skip
 
@@ -88,7 +94,13 @@ def main():
     parser.add_argument("--init", default="sfm", help="sfm | random | sfm+random")
     parser.add_argument("--init-num-points", type=int, default=20_000, help="random ones")
     parser.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
-    parser.add_argument("--set", nargs="*", default=[], help="config overrides: a.b=value")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        action="extend",
+        default=[],
+        help="config overrides: a.b=value (repeatable)",
+    )
     args = parser.parse_args()
     if not BUST.exists():
         raise SystemExit(f"error: {BUST} not found (the shared data folder beside the repo)")
