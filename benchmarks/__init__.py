@@ -5,6 +5,12 @@ from __future__ import annotations
 import ast
 
 
+def add_set_argument(parser, what: str = "config") -> None:
+    """The scripts' repeatable `--set key=value ...` option (read with `parse_sets`)."""
+    parser.add_argument("--set", nargs="*", action="extend", default=[],
+                        help=f"{what} overrides: a.b=value (repeatable)")  # fmt: skip
+
+
 def parse_sets(items: list[str]) -> dict:
     """`--set` arguments ("a.b=value") -> {"a.b": value}, for
     `ConfigDict.update_from_flattened_dict`; a value that is not a Python literal stays text."""

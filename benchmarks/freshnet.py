@@ -33,7 +33,7 @@ import time
 import jax
 from absl import logging
 
-from benchmarks import parse_sets
+from benchmarks import add_set_argument, parse_sets
 from configs import train_freshnet
 from freshnet_jax.train import train_and_evaluate
 
@@ -105,13 +105,7 @@ def main():
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--workdir", default=None, help="default: a temporary folder")
     parser.add_argument("--stop-at-step", type=int, default=None, help="needs --workdir")
-    parser.add_argument(
-        "--set",
-        nargs="*",
-        action="extend",
-        default=[],
-        help="config overrides: a.b=value (repeatable)",
-    )
+    add_set_argument(parser)
     args = parser.parse_args()
     if not args.dataset:
         raise SystemExit(BUILD_HINT)

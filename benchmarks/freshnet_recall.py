@@ -24,7 +24,7 @@ import os
 import numpy as np
 from absl import logging
 
-from benchmarks import parse_sets
+from benchmarks import add_set_argument, parse_sets
 from configs import train_freshnet
 from freshnet_jax import data, metrics, train
 from freshnet_jax.train_state import restore_best_variables
@@ -153,13 +153,7 @@ def main():
     parser.add_argument("--margin-m", type=float, default=0.005)
     parser.add_argument("--truncation-limits", default="1,0.5", help="comma-separated")
     parser.add_argument("--variant", default="default", choices=("default", "smoke", "paper"))
-    parser.add_argument(
-        "--set",
-        nargs="*",
-        action="extend",
-        default=[],
-        help="config overrides: a.b=value (repeatable)",
-    )
+    add_set_argument(parser)
     args = parser.parse_args()
     logging.set_verbosity(logging.WARNING)
     config = train_freshnet.get_config(args.variant)

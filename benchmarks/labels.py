@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from benchmarks import parse_sets
+from benchmarks import add_set_argument, parse_sets
 from gsplat_jax.camera import Camera
 from gsplat_jax.io import colmap, ply
 from gsplat_jax.io import scene as scene_io
@@ -83,13 +83,7 @@ def main() -> None:
         default="ED,MD,SD",
         help="depths of the depth test to compare (labels.depth_mode)",
     )
-    p.add_argument(
-        "--set",
-        nargs="*",
-        action="extend",
-        default=[],
-        help="build config overrides: a.b=value (repeatable)",
-    )
+    add_set_argument(p, "build config")
     args = p.parse_args()
     orchard_dir = pathlib.Path(args.orchard)
     config = build.default_config()

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import logging
 
-from benchmarks import parse_sets
+from benchmarks import add_set_argument, parse_sets
 from configs import train_splat
 from gsplat_jax import train
 from gsplat_jax.io import scene_extent
@@ -94,13 +94,7 @@ def main():
     parser.add_argument("--init", default="sfm", help="sfm | random | sfm+random")
     parser.add_argument("--init-num-points", type=int, default=20_000, help="random ones")
     parser.add_argument("--workdir", type=Path, default=None, help="default: a temporary folder")
-    parser.add_argument(
-        "--set",
-        nargs="*",
-        action="extend",
-        default=[],
-        help="config overrides: a.b=value (repeatable)",
-    )
+    add_set_argument(parser)
     args = parser.parse_args()
     if not BUST.exists():
         raise SystemExit(f"error: {BUST} not found (the shared data folder beside the repo)")
