@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import ast
+import json
+import os
+
+RUN_SETTINGS = "benchmark_settings.json"  # what benchmarks.freshnet trained a workdir with
 
 
 def add_set_argument(parser, what: str = "config") -> None:
@@ -24,3 +28,43 @@ def parse_sets(items: list[str]) -> dict:
         except (ValueError, SyntaxError):
             out[key] = text
     return out
+
+
+def freshnet_config(settings: dict):
+    """The training config of benchmarks.freshnet's `settings` (variant, max_steps,
+    batch_size, set: [key=value])."""
+    from configs import train_freshnet
+
+    config = train_freshnet.get_config(settings["variant"])
+    if settings.get("max_steps") is not None:
+        config.max_steps = settings["max_steps"]
+    if settings.get("batch_size") is not None:
+        config.data.batch_size = settings["batch_size"]
+    config.update_from_flattened_dict(parse_sets(settings.get("set", [])))
+    return config
+
+
+def save_settings(workdir: str, settings: dict) -> None:
+    """Records `settings` in workdir/RUN_SETTINGS, or checks them against the recorded ones
+    (a resumed run must train as it started)."""
+    from gsplat_jax.io import atomic
+
+    path = os.path.join(workdir, RUN_SETTINGS)
+    old = load_settings(workdir)
+    if old is not None and old != settings:
+        raise SystemExit(f"{path}: the workdir was trained with {old}, this call asks for "
+                         f"{settings}; use another --workdir")  # fmt: skip
+    if old is None:
+        os.makedirs(workdir, exist_ok=True)
+        atomic.write_json(path, settings, indent=1, sort_keys=True)
+
+
+def load_settings(workdir: str) -> dict | None:
+    """workdir/RUN_SETTINGS, or None for a workdir without it."""
+    path = os.path.join(workdir, RUN_SETTINGS)
+    if not os.path.exists(path):
+        return None
+    try:
+        return json.loads(open(path).read())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{path}: not JSON ({e})") from e

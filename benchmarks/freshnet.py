@@ -33,8 +33,7 @@ import time
 import jax
 from absl import logging
 
-from benchmarks import add_set_argument, parse_sets
-from configs import train_freshnet
+from benchmarks import add_set_argument, freshnet_config, save_settings
 from freshnet_jax.train import train_and_evaluate
 
 BUILD_HINT = """no --dataset given. Build the default synthetic orchard's datasets first:
@@ -112,14 +111,12 @@ def main():
     if args.stop_at_step is not None and not args.workdir:
         parser.error("--stop-at-step needs --workdir (the run goes on from its checkpoints)")
     logging.set_verbosity(logging.WARNING)
-    config = train_freshnet.get_config(args.variant)
+    settings = dict(variant=args.variant, max_steps=args.max_steps, batch_size=args.batch_size,
+                    set=list(args.set))  # fmt: skip
+    config = freshnet_config(settings)
     config.dataset = args.dataset
-    if args.max_steps is not None:
-        config.max_steps = args.max_steps
-    if args.batch_size is not None:
-        config.data.batch_size = args.batch_size
-    config.update_from_flattened_dict(parse_sets(args.set))
     workdir = args.workdir or tempfile.mkdtemp(prefix="freshnet_bench_")
+    save_settings(workdir, settings)  # benchmarks.freshnet_recall reads them back
     print(f"dataset {args.dataset}, variant {args.variant}, {config.max_steps} steps, batch "
           f"{config.data.batch_size}, devices {jax.devices()}, workdir {workdir}")  # fmt: skip
     start = time.perf_counter()

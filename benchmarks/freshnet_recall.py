@@ -11,8 +11,9 @@ grown by --margin-m on every side, and its truncation (the fraction of the fruit
 image, `Labels.truncation`). Prints recall at IoU 0.5 per occlusion bin, split by that count
 and by truncation, then the detection metrics (neutral F1, precision, recall) with the labels
 over each truncation limit left out of the ground truth (1: the paper's definition). The
-workdir keeps no config: --variant and --set must repeat the training run's (those of
-`benchmarks.freshnet`).
+config is the one `benchmarks.freshnet` recorded in the workdir (benchmark_settings.json), with
+--set on top (e.g. post.nms_iou=0.3 to evaluate other decoding); a workdir without it (trained
+otherwise) takes --variant and --set, which must then repeat the training run's.
 """
 
 from __future__ import annotations
@@ -24,8 +25,7 @@ import os
 import numpy as np
 from absl import logging
 
-from benchmarks import add_set_argument, parse_sets
-from configs import train_freshnet
+from benchmarks import RUN_SETTINGS, add_set_argument, freshnet_config, load_settings
 from freshnet_jax import data, metrics, train
 from freshnet_jax.train_state import restore_best_variables
 from gsplat_jax import pointcloud
@@ -152,13 +152,23 @@ def main():
     parser.add_argument("--member", type=int, default=0)
     parser.add_argument("--margin-m", type=float, default=0.005)
     parser.add_argument("--truncation-limits", default="1,0.5", help="comma-separated")
-    parser.add_argument("--variant", default="default", choices=("default", "smoke", "paper"))
-    add_set_argument(parser)
+    parser.add_argument("--variant", default=None, choices=("default", "smoke", "paper"),
+                        help="only for a workdir without benchmark settings")  # fmt: skip
+    add_set_argument(parser, "evaluation config")
     args = parser.parse_args()
     logging.set_verbosity(logging.WARNING)
-    config = train_freshnet.get_config(args.variant)
+    settings = load_settings(args.workdir)
+    if settings is None:
+        print(f"{args.workdir}: no {RUN_SETTINGS} (not trained by benchmarks.freshnet): the "
+              "config is --variant's with --set; they must repeat the training run's")  # fmt: skip
+        settings = dict(variant=args.variant or "default", set=list(args.set))
+    elif args.variant is not None and args.variant != settings["variant"]:
+        raise SystemExit(f"{args.workdir}: trained with variant {settings['variant']!r}, "
+                         f"not {args.variant!r}")  # fmt: skip
+    else:  # the training run's settings, then --set on top (evaluation overrides)
+        settings = dict(settings, set=list(settings.get("set", [])) + list(args.set))
+    config = freshnet_config(settings)
     config.dataset = args.dataset
-    config.update_from_flattened_dict(parse_sets(args.set))
     members = restore_best_variables(args.workdir)
     if not 0 <= args.member < len(members):
         raise SystemExit(f"{args.workdir}: --member {args.member} of {len(members)} members")

@@ -91,3 +91,23 @@ def test_candidate_rows_and_decoding_table_by_hand():
     assert lines[3].split() == ["50%-70%", "1", "1.000", "1.000", "1.000"]
     assert lines[4].split() == ["70%-85%", "1", "0.000", "0.000", "0.000"]
     assert lines[5].split() == ["all", "3", "0.333", "0.667", "0.333"]
+
+
+def test_benchmark_settings_are_recorded_checked_and_rebuild_the_config(tmp_path):
+    """benchmarks.freshnet records what it trained with; a resume asking for other settings is
+    refused naming the file; the recall script rebuilds the same config from it."""
+    import pytest
+
+    import benchmarks
+
+    settings = dict(variant="smoke", max_steps=7, batch_size=2,
+                    set=["data.source_size=(325,325)", "seed=2"])  # fmt: skip
+    benchmarks.save_settings(str(tmp_path), settings)
+    benchmarks.save_settings(str(tmp_path), dict(settings))  # the same: a resume
+    assert benchmarks.load_settings(str(tmp_path)) == settings
+    with pytest.raises(SystemExit, match="benchmark_settings.json: the workdir was trained"):
+        benchmarks.save_settings(str(tmp_path), dict(settings, set=["seed=3"]))
+    config = benchmarks.freshnet_config(benchmarks.load_settings(str(tmp_path)))
+    assert config.max_steps == 7 and config.data.batch_size == 2 and config.seed == 2
+    assert tuple(config.data.source_size) == (325, 325)
+    assert benchmarks.load_settings(str(tmp_path / "none")) is None
