@@ -37,8 +37,8 @@ def common(variant: str) -> ml_collections.ConfigDict:
     c.dataset = build_dataset.get_config(variant)
     c.train = train_freshnet.get_config(variant)
     c.bootstrap = ml_collections.ConfigDict(dict(n_resamples=200, seed=0, confidence=0.95))
-    # Tukey's HSD runs on the scores of `folds` disjoint folds of the test images (grouped by
-    # origin, dealt by `seed`), the seeds' concatenated: independent observations.
+    # Tukey's HSD runs on the scores of `folds` disjoint folds of the test images (each photo
+    # or view whole, dealt by `seed`), averaged over the training seeds: independent units.
     c.tukey = ml_collections.ConfigDict(dict(folds=10, seed=0))
     c.sweep_index = -1
     c.merge = False

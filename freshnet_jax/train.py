@@ -428,8 +428,9 @@ def train_and_evaluate(
 
     writer = MetricsWriter(os.path.join(workdir, "metrics.jsonl"), enabled=_is_writer())
     writer.truncate_after(int(state.step))
-    # Wall seconds count from the run's start across resumes: on from the last row kept.
-    offset = _last_wall_seconds(writer.path) if restored is not None else 0.0
+    # Wall seconds count from the run's start across resumes: on from the last row kept (read
+    # where the rows are written, once truncated).
+    offset = _last_wall_seconds(writer.path) if restored is not None and _is_writer() else 0.0
     last = config.max_steps if stop_at_step is None else min(stop_at_step, config.max_steps)
     step = int(state.step)
     bar, meter, shown = ProgressBar(last, start=step, enabled=_is_writer()), _Throughput(bs), {}

@@ -266,7 +266,7 @@ def write_point_cloud(path, cloud: PointCloud, write_ids: bool = True) -> None:
     MeshLab open it) and, if write_ids, its Gaussian ids as int64 to `ids_path(path)`; both
     atomically."""
     target = ids_path(path)
-    if os.path.exists(target):  # a stale sidecar would be read as this cloud's ids
+    if not write_ids and os.path.exists(target):  # a stale sidecar would be read as its ids
         os.remove(target)
     ply.write_points_ply(path, cloud.points, cloud.colors)
     if write_ids:

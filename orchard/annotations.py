@@ -140,10 +140,13 @@ def _read_doc(path, what: str) -> dict:
 
 @contextlib.contextmanager
 def _naming(path, where: str = ""):
-    """Re-raises a bad row's KeyError, TypeError or ValueError as a ValueError naming `path`."""
+    """Re-raises a bad row's KeyError, TypeError or ValueError as a ValueError naming `path`
+    (once: an error that already names it passes unchanged)."""
     try:
         yield
     except (KeyError, TypeError, ValueError) as e:
+        if type(e) is ValueError and str(e).startswith(f"{path}: "):
+            raise
         what = str(e) if type(e) is ValueError else f"{type(e).__name__} {e}"
         raise ValueError(f"{path}: {where}{what}") from e
 

@@ -59,11 +59,11 @@ def test_reading_bad_files_names_the_file_and_row(tmp_path):
     doc = json.loads(path.read_text())
     doc["fruits"][1]["rotation"] = np.eye(3)[[1, 0, 2]].tolist()  # a reflection
     path.write_text(json.dumps(doc))
-    with pytest.raises(ValueError, match=r"annotations.json: fruit 3: rotation is not a rotation"):
+    with pytest.raises(ValueError, match=r"^[^:]*annotations.json: fruit 3: rotation is not a"):
         ann.read_annotations(path)
     del doc["fruits"][1]["center"]
     path.write_text(json.dumps(doc))
-    with pytest.raises(ValueError, match=r"annotations.json: fruit row 1: KeyError 'center'"):
+    with pytest.raises(ValueError, match=r"^[^:]*annotations.json: fruit row 1: KeyError 'cent"):
         ann.read_annotations(path)
     path.write_text('{"version": 1, "fruits": [')
     with pytest.raises(ValueError, match=r"annotations.json: not a JSON file"):
@@ -76,11 +76,11 @@ def test_reading_bad_files_names_the_file_and_row(tmp_path):
     doc = json.loads(trees.read_text())
     doc["trees"][0]["split"] = "tset"
     trees.write_text(json.dumps(doc))
-    with pytest.raises(ValueError, match=r"trees.json: tree row 0: tree 4: unknown split 'tset'"):
+    with pytest.raises(ValueError, match=r"^[^:]*trees.json: tree row 0: tree 4: unknown split"):
         ann.read_trees(trees)
     doc["trees"][0].update(split="train", center=[0.0, 1.0])
     trees.write_text(json.dumps(doc))
-    with pytest.raises(ValueError, match=r"trees.json: tree row 0: cannot reshape"):
+    with pytest.raises(ValueError, match=r"^[^:]*trees.json: tree row 0: cannot reshape"):
         ann.read_trees(trees)
 
 

@@ -265,7 +265,7 @@ def test_pct_and_jsonl_round_trip(tmp_path):
     assert sweep_rows.read_jsonl(path) == rows
 
 
-def test_seeds_are_averaged_and_folds_concatenated():
+def test_seeds_are_averaged_and_so_are_their_folds():
     rows0 = fake_occlusion_rows()
     rows1 = [
         dict(r, seed=1, metrics=dict(r["metrics"], f1=r["metrics"]["f1"] + 0.1)) for r in rows0
@@ -276,7 +276,8 @@ def test_seeds_are_averaged_and_folds_concatenated():
     first = next(r for r in table if (r["train_limit"], r["test_limit"]) == (1.0, 1.0))
     np.testing.assert_allclose(first["f1"], rows0[0]["metrics"]["f1"] + 0.05)
     samples = sweep_rows.fold_samples(parsed)
-    assert all(v.shape == (2 * K,) for v in samples.values())
+    assert all(v.shape == (K,) for v in samples.values())
+    np.testing.assert_allclose(samples[("original", 1.0, 1.0)], rows0[0]["folds"]["neutral_f1"])
 
 
 def test_rows_in_the_shape_of_metrics_evaluate_and_percentile_interval():

@@ -251,8 +251,8 @@ def write_occlusion_report(rows: Sequence, outdir, context: Mapping) -> pathlib.
 
     md += "### Best train limits per test limit (Table 2)\n\n"
     md += f"Train limits in the best-performing group of Tukey's HSD (p > {alpha} between them)"
-    md += " on the neutral F1 of disjoint folds of the test images (grouped by origin; all"
-    md += " seeds' folds), best mean first "
+    md += " on the neutral F1 of disjoint folds of the test images (each photo or view whole;"
+    md += " averaged over seeds), best mean first "
     md += "([best_groups.csv](best_groups.csv)); the paper's Table 2 beside them.\n\n"
     md += _table2_md(best_rows, sources) + "\n"
     md += "### Train limits across all test limits (Table 3)\n\n"

@@ -26,9 +26,9 @@ Dataset-size row, one per (kind, fraction, seed):
   predicted_axes, true_axes: [M][3] unit fruit axes of the matched test fruits (same frame).
 
 Seeds: every CSV has one row per setting with the metrics and interval bounds averaged over seeds
-(`num_seeds` says how many). The samples handed to Tukey's HSD are the fold scores of all seeds,
-concatenated in seed order, so seed-to-seed spread counts as well as the spread over test
-images.
+(`num_seeds` says how many). The samples handed to Tukey's HSD are the K fold scores, each
+averaged over the seeds: the folds are disjoint sets of test images, the independent units
+(the seeds score the same images, so the spread between seeds does not enter the test).
 """
 
 from __future__ import annotations
@@ -239,12 +239,13 @@ def occlusion_table(rows: Sequence[OcclusionRow]) -> list[dict]:
 
 
 def fold_samples(rows: Sequence[OcclusionRow], metric: str = "neutral_f1") -> dict:
-    """(source, train_limit, test_limit) -> [S * K] fold scores of all seeds, in seed order."""
+    """(source, train_limit, test_limit) -> [K] fold scores, each the mean over the seeds (the
+    seeds score the same folds' images, so their S x K scores are not independent)."""
     out = {}
     for key, g in group_by(rows, "source", "train_limit", "test_limit").items():
         if len({len(r.folds[metric]) for r in g}) != 1:
             raise ValueError(f"occlusion rows {key}: seeds have different fold counts")
-        out[key] = np.concatenate([r.folds[metric] for r in g])
+        out[key] = np.mean([r.folds[metric] for r in g], axis=0)
     return out
 
 

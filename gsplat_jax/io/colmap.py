@@ -111,10 +111,13 @@ def _undistorted_copy(model_dir: str, image_dir: str, image_paths: list[str], ca
         if not _model_format(os.path.join(tmp, "sparse")):
             raise SceneError(f"{model_dir}: pycolmap.undistort_images wrote no model into {tmp}")
         open(os.path.join(tmp, _MARKER), "w").close()
-        # Another process may have finished the same copy meanwhile: keep its folder (it may be
-        # reading it). Otherwise `out` is absent or an incomplete earlier attempt.
-        if not os.path.isfile(os.path.join(out, _MARKER)):
-            atomic.replace_folder(tmp, out)
+        try:
+            os.rename(tmp, out)  # fails if `out` exists (not empty)
+        except OSError:
+            # Another process may have finished the same copy meanwhile: keep its folder (it
+            # may be reading it). Otherwise `out` is an incomplete earlier attempt.
+            if not os.path.isfile(os.path.join(out, _MARKER)):
+                atomic.replace_folder(tmp, out)
     finally:
         if os.path.isdir(tmp):
             shutil.rmtree(tmp)
