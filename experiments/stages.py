@@ -13,7 +13,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import pathlib
+import shutil
 import time
 from collections.abc import Callable
 
@@ -96,7 +98,13 @@ def run_stage(
         summary=summary or {},
     )
     atomic.write_json(partial / MARKER, doc, indent=1, sort_keys=True, default=list)
-    atomic.replace_folder(partial, final)  # a final folder without MARKER is replaced
+    try:
+        os.rename(partial, final)  # fails if `final` exists (not empty)
+    except OSError:
+        if is_finished(final):  # another job finished the same stage meanwhile: keep it
+            shutil.rmtree(partial, ignore_errors=True)
+        else:  # a final folder without MARKER: replaced
+            atomic.replace_folder(partial, final)
     logging.info("stage %s: done in %.1f s", name, seconds)
     return stage
 
