@@ -170,7 +170,7 @@ def main() -> None:
 
     tree = trees[0]
     gs = tree_splats.tree_gaussians(splat, tree, keep_capacity=True)
-    orbit = build.default_config().orbit
+    orbit = ml_collections.ConfigDict(config.orbit.to_dict())  # --set orbit.* applies
     orbit.height_steps, orbit.roll_steps, orbit.pitch_steps, orbit.distance_steps = 1, 1, 1, 1
     orbit.yaw_steps, orbit.scale = args.views, 0.25
     poses, K, width, height = views.orbit_cameras(tree.center, orbit)
