@@ -35,6 +35,8 @@ def _read_png(path: pathlib.Path) -> np.ndarray:
 
 
 def _summary(errors_m: np.ndarray) -> str:
+    if errors_m.size == 0:
+        return "no pixel seen by both (n=0)"
     d = errors_m * 1e3
     p10, p50, p90 = np.percentile(d, [10, 50, 90])
     return (f"median {p50:+7.1f}  p10 {p10:+7.1f}  p90 {p90:+8.1f} mm, "
@@ -47,6 +49,8 @@ def main() -> None:
     p.add_argument("--splat", required=True)
     p.add_argument("--every", type=int, default=8)
     args = p.parse_args()
+    if args.every < 1:
+        p.error(f"--every={args.every}: must be at least 1")
     orchard = pathlib.Path(args.orchard)
     scene = colmap.load_colmap(orchard, test_every=0)
     splat = ply.read_ply(args.splat)
@@ -54,8 +58,11 @@ def main() -> None:
     for i in range(0, scene.num_images, args.every):
         stem = pathlib.Path(scene.image_paths[i]).stem
         exact = _read_png(orchard / "depth" / f"{stem}.png") / 1000.0
-        fruit = _read_png(orchard / "instances" / f"{stem}.png") > 0
-        interior = cv2.erode(fruit.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        # A fruit's interior: its pixels whose 5 x 5 neighbourhood is all this fruit (not the
+        # union's erosion, which kept the edges between touching fruits).
+        inst = _read_png(orchard / "instances" / f"{stem}.png").astype(np.uint16)
+        box = np.ones((5, 5), np.uint8)
+        interior = (inst > 0) & (cv2.erode(inst, box) == inst) & (cv2.dilate(inst, box) == inst)
         (cam,) = scene_io.cameras(scene, [i])
         for mode in MODES:
             depth, alpha, _ = rendering.render(splat, cam, render_mode=mode)

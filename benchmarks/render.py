@@ -121,6 +121,8 @@ def main():
         "16, gsplat's and the API's default, elsewhere)",
     )  # fmt: skip
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats={args.repeats}: must be at least 1")
     if args.tile_size is None:
         args.tile_size = fastest_tile_size()
     if not GARDEN.exists():
