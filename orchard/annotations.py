@@ -140,13 +140,10 @@ def _read_doc(path, what: str) -> dict:
 
 @contextlib.contextmanager
 def _naming(path, where: str = ""):
-    """Re-raises a bad row's KeyError, TypeError or ValueError as a ValueError naming `path`
-    (once: an error that already names it passes unchanged)."""
+    """Re-raises a bad row's KeyError, TypeError or ValueError as a ValueError naming `path`."""
     try:
         yield
     except (KeyError, TypeError, ValueError) as e:
-        if type(e) is ValueError and str(e).startswith(f"{path}: "):
-            raise
         what = str(e) if type(e) is ValueError else f"{type(e).__name__} {e}"
         raise ValueError(f"{path}: {where}{what}") from e
 
@@ -157,22 +154,23 @@ def read_annotations(path) -> list[FruitAnnotation]:
     known = {"id", "tree", "center", "axis", "calyx", "size", "rotation", "mesh"}
     out = []
     with _naming(path):
-        for i, row in enumerate(doc["fruits"]):
-            with _naming(path, f"fruit row {i}: "):
-                f = FruitAnnotation(
-                    id=int(row["id"]),
-                    tree=int(row["tree"]),
-                    center=np.asarray(row["center"], np.float64),
-                    axis=np.asarray(row["axis"], np.float64),
-                    calyx=np.asarray(row["calyx"], np.float64),
-                    size=np.asarray(row["size"], np.float64),
-                    rotation=np.asarray(row["rotation"], np.float64),
-                    mesh=row.get("mesh"),
-                    extra={k: v for k, v in row.items() if k not in known},
-                )
-            with _naming(path):
-                validate_fruit(f, atol=1e-5)
-            out.append(f)
+        rows = list(doc["fruits"])
+    for i, row in enumerate(rows):
+        with _naming(path, f"fruit row {i}: "):
+            f = FruitAnnotation(
+                id=int(row["id"]),
+                tree=int(row["tree"]),
+                center=np.asarray(row["center"], np.float64),
+                axis=np.asarray(row["axis"], np.float64),
+                calyx=np.asarray(row["calyx"], np.float64),
+                size=np.asarray(row["size"], np.float64),
+                rotation=np.asarray(row["rotation"], np.float64),
+                mesh=row.get("mesh"),
+                extra={k: v for k, v in row.items() if k not in known},
+            )
+        with _naming(path):
+            validate_fruit(f, atol=1e-5)
+        out.append(f)
     return out
 
 
@@ -201,17 +199,18 @@ def read_trees(path) -> list[TreeBox]:
     doc = _read_doc(path, "trees")
     out = []
     with _naming(path):
-        for i, r in enumerate(doc["trees"]):
-            with _naming(path, f"tree row {i}: "):
-                out.append(TreeBox(
-                    id=int(r["id"]),
-                    center=np.asarray(r["center"], np.float64).reshape(3),
-                    size=np.asarray(r["size"], np.float64).reshape(3),
-                    rotation=np.asarray(r["rotation"], np.float64).reshape(3, 3),
-                    split=r["split"],
-                ))  # fmt: skip
-                if r["split"] not in SPLITS:
-                    raise ValueError(f"tree {r['id']}: unknown split {r['split']!r}, not {SPLITS}")
+        rows = list(doc["trees"])
+    for i, r in enumerate(rows):
+        with _naming(path, f"tree row {i}: "):
+            out.append(TreeBox(
+                id=int(r["id"]),
+                center=np.asarray(r["center"], np.float64).reshape(3),
+                size=np.asarray(r["size"], np.float64).reshape(3),
+                rotation=np.asarray(r["rotation"], np.float64).reshape(3, 3),
+                split=r["split"],
+            ))  # fmt: skip
+            if r["split"] not in SPLITS:
+                raise ValueError(f"tree {r['id']}: unknown split {r['split']!r}, not {SPLITS}")
     return out
 
 
