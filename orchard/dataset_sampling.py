@@ -113,26 +113,25 @@ def subsample(
     )
     name = name or f"{dataset.info['name']}-x{fraction:g}"
     info = dataset.info
-    if eval_dataset is None:
-        with DatasetWriter(
-            out_path, name, info["source"], info.get("config"), info["trees"], provenance
-        ) as writer:
-            for s in dataset.samples:
-                if s.split != TRAIN or s.id in keep:
-                    writer.add_from(dataset, s)
-        return read_dataset(out_path)
-    evaluation = _open(eval_dataset)
-    trees = _merged_trees(evaluation, dataset)
-    train_role, eval_role = info["source"], evaluation.info["source"]
-    provenance.update(eval_source=eval_role)
-    provenance["parents"].append(_parent(eval_role, evaluation))
-    config = {train_role: info.get("config"), f"eval_{eval_role}": evaluation.info.get("config")}
-    with DatasetWriter(out_path, name, "mixed", config, trees, provenance) as writer:
-        for s in chosen:
-            writer.add_from(dataset, s, f"{train_role}-{s.id}")
-        for s in evaluation.samples:
-            if s.split != TRAIN:
-                writer.add_from(evaluation, s, f"{eval_role}-{s.id}")
+    if eval_dataset is None:  # (parent, id prefix, samples) in the order they are written
+        source, config, trees = info["source"], info.get("config"), info["trees"]
+        parts = [(dataset, "", [s for s in dataset.samples if s.split != TRAIN or s.id in keep])]
+    else:
+        evaluation = _open(eval_dataset)
+        trees = _merged_trees(evaluation, dataset)
+        train_role, eval_role = info["source"], evaluation.info["source"]
+        provenance.update(eval_source=eval_role)
+        provenance["parents"].append(_parent(eval_role, evaluation))
+        source, held_out = "mixed", [s for s in evaluation.samples if s.split != TRAIN]
+        config = {
+            train_role: info.get("config"),
+            f"eval_{eval_role}": evaluation.info.get("config"),
+        }
+        parts = [(dataset, f"{train_role}-", chosen), (evaluation, f"{eval_role}-", held_out)]
+    with DatasetWriter(out_path, name, source, config, trees, provenance) as writer:
+        for parent, prefix, samples in parts:
+            for s in samples:
+                writer.add_from(parent, s, prefix + s.id)
     return read_dataset(out_path)
 
 
