@@ -52,8 +52,8 @@ def bootstrap(
     else:
         if len(units) != len(samples):
             raise ValueError(f"bootstrap: {len(units)} units for {len(samples)} samples")
-        _, unit_of = np.unique(np.asarray([str(u) for u in units]), return_inverse=True)
-        members = [np.flatnonzero(unit_of == u) for u in range(unit_of.max() + 1)]
+        num_units, unit_of = _unit_index(units)
+        members = [np.flatnonzero(unit_of == u) for u in range(num_units)]
         drawn = resample_indices(len(members), n_resamples, seed)
         idx = [np.concatenate([members[u] for u in row]) for row in drawn]
     if isinstance(samples, np.ndarray):
@@ -70,13 +70,20 @@ def fold_indices(units: Sequence, folds: int, seed: int) -> np.ndarray:
     (units, folds, seed), same folds."""
     if folds < 2:
         raise ValueError(f"fold_indices: folds={folds}, need at least 2")
-    names, unit_of = np.unique(np.asarray([str(u) for u in units]), return_inverse=True)
-    if len(names) < 1:
+    num_units, unit_of = _unit_index(units)
+    if num_units < 1:
         raise ValueError("fold_indices: no samples")
-    order = np.random.default_rng(seed).permutation(len(names))
-    fold_of_unit = np.empty(len(names), np.int64)
-    fold_of_unit[order] = np.arange(len(names)) % min(folds, len(names))
+    order = np.random.default_rng(seed).permutation(num_units)
+    fold_of_unit = np.empty(num_units, np.int64)
+    fold_of_unit[order] = np.arange(num_units) % min(folds, num_units)
     return fold_of_unit[unit_of]
+
+
+def _unit_index(units: Sequence) -> tuple[int, np.ndarray]:
+    """(U, [n] index in [0, U) of each sample's unit): the distinct units (compared as text)
+    in sorted order."""
+    names, unit_of = np.unique(np.asarray([str(u) for u in units]), return_inverse=True)
+    return len(names), unit_of.reshape(-1)
 
 
 def fold_statistics(samples: Sequence, fold: np.ndarray, statistic: Callable) -> object:
