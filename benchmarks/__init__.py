@@ -65,6 +65,7 @@ def load_settings(workdir: str) -> dict | None:
     if not os.path.exists(path):
         return None
     try:
-        return json.loads(open(path).read())
+        with open(path) as f:
+            return json.load(f)
     except json.JSONDecodeError as e:
         raise SystemExit(f"{path}: not JSON ({e})") from e
