@@ -357,17 +357,11 @@ def _write_test_metrics(folder: str, members: list[dict]) -> None:
     atomic.write_json(os.path.join(folder, "test_metrics.json"), doc, indent=2, sort_keys=True)
 
 
-def _last_wall_seconds(path: str) -> float:
-    """The largest train/ or eval/ wall_seconds of the rows in metrics.jsonl `path` (0 if
-    none): where a resumed run's clock goes on."""
-    if not os.path.exists(path):
-        return 0.0
-    walls = [0.0]
-    with open(path) as f:
-        for line in f:
-            row = json.loads(line)
-            walls += [float(v) for k, v in row.items() if k.endswith("/wall_seconds")]
-    return max(walls)
+def _last_wall_seconds(rows: list[dict]) -> float:
+    """The largest train/ or eval/ wall_seconds of metrics.jsonl's `rows` (0 if none): where a
+    resumed run's clock goes on."""
+    walls = [float(v) for row in rows for k, v in row.items() if k.endswith("/wall_seconds")]
+    return max(walls, default=0.0)
 
 
 def train_and_evaluate(
@@ -427,10 +421,9 @@ def train_and_evaluate(
     forward = make_forward(model, config)
 
     writer = MetricsWriter(os.path.join(workdir, "metrics.jsonl"), enabled=_is_writer())
-    writer.truncate_after(int(state.step))
-    # Wall seconds count from the run's start across resumes: on from the last row kept (read
-    # where the rows are written, once truncated).
-    offset = _last_wall_seconds(writer.path) if restored is not None and _is_writer() else 0.0
+    kept = writer.truncate_after(int(state.step))
+    # Wall seconds count from the run's start across resumes: on from the last row kept.
+    offset = _last_wall_seconds(kept) if restored is not None else 0.0
     last = config.max_steps if stop_at_step is None else min(stop_at_step, config.max_steps)
     step = int(state.step)
     bar, meter, shown = ProgressBar(last, start=step, enabled=_is_writer()), _Throughput(bs), {}

@@ -61,25 +61,29 @@ class MetricsWriter:
             os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         self.path, self.enabled = path, enabled
 
-    def truncate_after(self, step: int) -> None:
-        """Drops rows past `step` (written by a run that died before its next checkpoint)."""
+    def truncate_after(self, step: int) -> list[dict]:
+        """Drops rows past `step` (written by a run that died before its next checkpoint) and
+        returns the rows kept, parsed ([] when not enabled or there is no file yet)."""
         if not self.enabled or not os.path.exists(self.path):
-            return
+            return []
         with open(self.path) as f:
             lines = f.readlines()
-        rows = []
+        kept, rows = [], []
         for i, line in enumerate(lines):
             if not line.strip():
                 continue
             try:
-                row_step = json.loads(line)["step"]
+                row = json.loads(line)
+                row_step = row["step"]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
                 if i == len(lines) - 1 and not line.endswith("\n"):
                     break  # torn by a run killed while writing it
                 raise ValueError(f"{self.path}: line {i + 1} is no metrics row ({e!r})") from e
             if row_step <= step:
-                rows.append(line if line.endswith("\n") else line + "\n")
-        atomic.write_text(self.path, "".join(rows))
+                kept.append(line if line.endswith("\n") else line + "\n")
+                rows.append(row)
+        atomic.write_text(self.path, "".join(kept))
+        return rows
 
     def write(self, step: int, **metrics) -> None:
         if not self.enabled:

@@ -356,7 +356,9 @@ def test_resume_equals_one_run(smoke_run, sphere_dataset, tmp_path):
     c = smoke_config(sphere_dataset)
     part = train.train_and_evaluate(c, str(tmp_path), stop_at_step=c.max_steps // 2 + 1)
     assert part["steps"] == c.max_steps // 2 + 1
-    first = train._last_wall_seconds(str(tmp_path / "metrics.jsonl"))
+    first = train._last_wall_seconds(
+        [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+    )
     train.train_and_evaluate(c, str(tmp_path))
     _assert_close(_params(str(tmp_path)), _params(workdir))
     # The resumed run's clock goes on from the first part's: wall seconds never fall.

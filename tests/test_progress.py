@@ -19,8 +19,9 @@ def test_truncate_after_drops_later_rows_and_a_torn_last_line(tmp_path):
         w.write(step, loss=np.float32(0.5))
     with open(path, "a") as f:
         f.write('{"step": 5, "lo')  # the run was killed while writing this row
-    w.truncate_after(3)
+    kept = w.truncate_after(3)
     assert _rows(path) == [1, 2, 3]
+    assert kept == [{"step": s, "loss": 0.5} for s in (1, 2, 3)]
     w.write(4, loss=1.0)
     assert _rows(path) == [1, 2, 3, 4]
     assert json.loads(path.read_text().splitlines()[0]) == {"step": 1, "loss": 0.5}
@@ -29,7 +30,7 @@ def test_truncate_after_drops_later_rows_and_a_torn_last_line(tmp_path):
 def test_truncate_after_keeps_a_complete_last_row_without_newline(tmp_path):
     path = tmp_path / "metrics.jsonl"
     path.write_text('{"step": 1}\n{"step": 2}')
-    progress.MetricsWriter(str(path)).truncate_after(5)
+    assert progress.MetricsWriter(str(path)).truncate_after(5) == [{"step": 1}, {"step": 2}]
     progress.MetricsWriter(str(path)).write(3)
     assert _rows(path) == [1, 2, 3]
 
@@ -48,3 +49,11 @@ def test_truncate_after_names_the_file_and_line_of_a_bad_row(tmp_path):
 def test_to_jsonable_turns_arrays_and_keys_into_json():
     obj = {1: np.arange(2), "b": (np.float32(0.5), [np.int64(3)])}
     assert json.loads(json.dumps(progress.to_jsonable(obj))) == {"1": [0, 1], "b": [0.5, [3]]}
+
+
+def test_truncate_after_without_a_file_or_disabled_keeps_nothing(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    assert progress.MetricsWriter(str(path)).truncate_after(3) == []
+    path.write_text('{"step": 1}\n')
+    assert progress.MetricsWriter(str(path), enabled=False).truncate_after(3) == []
+    assert path.read_text() == '{"step": 1}\n'
