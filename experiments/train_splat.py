@@ -23,8 +23,11 @@ def main(argv):
     logging.info("devices: %s", jax.devices())
     logging.info("config:\n%s", _CONFIG.value)
     result = train_and_evaluate(_CONFIG.value, _WORKDIR.value)
-    logging.info("eval: psnr %.2f ssim %.4f (%d Gaussians, %s s/step)", result["psnr"],
-                 result["ssim"], result["num_gaussians"], result["seconds_per_step"])  # fmt: skip
+    if result["psnr"] is None:
+        logging.info("eval: no held-out views (test_every = 0)")
+    else:
+        logging.info("eval: psnr %.2f ssim %.4f", result["psnr"], result["ssim"])
+    logging.info("%d Gaussians, %s s/step", result["num_gaussians"], result["seconds_per_step"])
 
 
 if __name__ == "__main__":

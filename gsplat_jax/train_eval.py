@@ -49,8 +49,8 @@ def output_stem(name: str) -> str:
 
 def evaluate(gaussians: Gaussians, scene: SceneData, config, outdir: str, test_cams) -> dict:
     """Renders the held-out views, writes `outdir/renders/STEM.png` (render | photo) and
-    `outdir/depth/STEM.png` (uint16 mm; `output_stem`), and returns mean psnr and ssim (nan if
-    none)."""
+    `outdir/depth/STEM.png` (uint16 mm; `output_stem`), and returns mean psnr and ssim (None,
+    JSON's null, when there are no held-out views: `test_every = 0`)."""
     os.makedirs(os.path.join(outdir, "renders"), exist_ok=True)
     os.makedirs(os.path.join(outdir, "depth"), exist_ok=True)
     indices = scene.test_indices
@@ -67,10 +67,9 @@ def evaluate(gaussians: Gaussians, scene: SceneData, config, outdir: str, test_c
         side = np.concatenate([(rgb * 255.0 + 0.5).astype(np.uint8), photo], axis=1)
         _write_png(os.path.join(outdir, "renders", f"{stem}.png"), side)
         _write_png(os.path.join(outdir, "depth", f"{stem}.png"), depth_to_png16(depth))
-    nan = float("nan")
     views = zip(indices, psnrs, ssims, strict=True)
     return dict(
-        psnr=float(np.mean(psnrs)) if psnrs else nan,
-        ssim=float(np.mean(ssims)) if ssims else nan,
+        psnr=float(np.mean(psnrs)) if psnrs else None,
+        ssim=float(np.mean(ssims)) if ssims else None,
         per_view={scene.names[i]: dict(psnr=p, ssim=s) for i, p, s in views},
     )
