@@ -196,16 +196,33 @@ def _gather(x, idx):
     return jax.vmap(lambda a, i: a[i])(x, idx)
 
 
-def sample_image(fmap, uv, stride: int):
-    """Bilinear sampling. fmap: [h, w, C] feature map of stride `stride`; uv: [N, 2] continuous
-    pixel coordinates of the input image (pixel centres at +0.5) -> ([N, C], inside [N] bool).
-    Feature cell (i, j) is centred at ((j + 0.5) s, (i + 0.5) s); outside the image -> 0."""
+def feature_grid(size: int, strides) -> tuple[int, float, float]:
+    """Where the cells of 3x3 'SAME' convolutions (`Conv3x3`) with `strides` over `size` input
+    pixels lie along one image axis -> (cells, origin, step): cell j is centred at origin +
+    step j in the input's continuous pixel coordinates (pixel centres at +0.5). A stride-2 layer
+    over an even length pads (0, 1), so its cell j sits on input cell 2 j + 1."""
+    cells, origin, step = size, 0.5, 1.0
+    for s in strides:
+        cells, (low, _) = _same_padding(cells, s)
+        origin += step * (1 - low)  # the window's centre: input cell s j - low + 1
+        step *= s
+    return cells, origin, step
+
+
+def sample_image(fmap, uv, image_hw, strides=()):
+    """Bilinear sampling. fmap: [h, w, C] features of `Conv3x3` layers with `strides` over an
+    image of image_hw = (H, W) pixels (strides () : fmap is that image); uv: [N, 2] continuous
+    pixel coordinates of the image (pixel centres at +0.5) -> ([N, C], inside [N] bool). Cell
+    (i, j) is centred where its convolution windows are (`feature_grid`); clamped to the edge
+    cells within the image, 0 outside it."""
     h, w, _ = fmap.shape
-    f = uv / stride - 0.5
-    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w * stride) & (uv[:, 1] >= 0)
-    inside &= uv[:, 1] <= h * stride
-    fx = jnp.clip(f[:, 0], 0.0, w - 1.0)
-    fy = jnp.clip(f[:, 1], 0.0, h - 1.0)
+    (hc, oy, sy), (wc, ox, sx) = (feature_grid(int(n), strides) for n in image_hw)
+    if (hc, wc) != (h, w):
+        raise ValueError(f"a {h} x {w} feature map is no {tuple(strides)}-strided {image_hw} image")
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] <= image_hw[1]) & (uv[:, 1] >= 0)
+    inside &= uv[:, 1] <= image_hw[0]
+    fx = jnp.clip((uv[:, 0] - ox) / sx, 0.0, w - 1.0)
+    fy = jnp.clip((uv[:, 1] - oy) / sy, 0.0, h - 1.0)
     x0 = jnp.clip(jnp.floor(fx).astype(jnp.int32), 0, w - 2 if w > 1 else 0)
     y0 = jnp.clip(jnp.floor(fy).astype(jnp.int32), 0, h - 2 if h > 1 else 0)
     x1, y1 = jnp.minimum(x0 + 1, w - 1), jnp.minimum(y0 + 1, h - 1)
@@ -374,7 +391,7 @@ def crop_patches(rgb, depth, K, centers, patch_m: float, patch_px: int):
     u = uv[:, 0, None, None] + g[None, None, :] * (0.5 * patch_m * K[0, 0] / z)[:, None, None]
     v = uv[:, 1, None, None] + g[None, :, None] * (0.5 * patch_m * K[1, 1] / z)[:, None, None]
     q = jnp.stack(jnp.broadcast_arrays(u, v), axis=-1).reshape(-1, 2)  # [R P P, 2]
-    colour, inside = sample_image(rgb.astype(jnp.float32) / 255.0, q, 1)
+    colour, inside = sample_image(rgb.astype(jnp.float32) / 255.0, q, (h, w))
     iu = jnp.clip(jnp.floor(q[:, 0]).astype(jnp.int32), 0, w - 1)
     iv = jnp.clip(jnp.floor(q[:, 1]).astype(jnp.int32), 0, h - 1)
     inside &= (q[:, 0] < w) & (q[:, 1] < h)
@@ -523,17 +540,18 @@ class FreshNet(nn.Module):
         mc = self.config.model  # no dropout or batch statistics: `train` adds candidates only.
         xyz, rgb = batch.points[..., :3], batch.points[..., 3:]
         valid = batch.point_valid.astype(bool)
-        stride = int(np.prod(mc.image_strides))
+        strides = tuple(mc.image_strides)
         fmap = ImageBranch(
             tuple(mc.image_channels),
-            tuple(mc.image_strides),
+            strides,
             mc.image_groups,
             name="image_branch",
         )(batch.image)
 
         def sample_at(points):
             uv = jax.vmap(project)(points, batch.K_image)
-            return jax.vmap(lambda f, q: sample_image(f, q, stride)[0])(fmap, uv)
+            hw = batch.image.shape[-3:-1]
+            return jax.vmap(lambda f, q: sample_image(f, q, hw, strides)[0])(fmap, uv)
 
         # Early fusion (TR3D+FF): image features at each point's projection.
         img = sample_at(xyz)

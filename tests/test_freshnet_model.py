@@ -110,13 +110,13 @@ def refiner_setup():
 def test_sample_image_matches_reference():
     rng = np.random.default_rng(0)
     fmap = rng.normal(size=(5, 7, 3)).astype(np.float32)
-    stride = 4
-    uv = np.array([[2.0, 2.0], [6.0, 2.0], [13.0, 9.5], [27.9, 19.9], [-1.0, 3.0]])
-    got, inside = model.sample_image(jnp.asarray(fmap), jnp.asarray(uv), stride)
-    # (2, 2) is the centre of cell (0, 0); (6, 2) of cell (0, 1); (13, 9.5) between cells.
+    # Two stride-2 layers over 20 x 28 pixels: cell j at 3.5 + 4 j (`feature_grid`).
+    uv = np.array([[3.5, 3.5], [7.5, 3.5], [13.0, 9.5], [27.9, 19.9], [-1.0, 3.0]])
+    got, inside = model.sample_image(jnp.asarray(fmap), jnp.asarray(uv), (20, 28), (2, 2))
+    # (3.5, 3.5) is the centre of cell (0, 0); (7.5, 3.5) of cell (0, 1); (13, 9.5) between.
     np.testing.assert_allclose(got[0], fmap[0, 0], rtol=1e-6)
     np.testing.assert_allclose(got[1], fmap[0, 1], rtol=1e-6)
-    fx, fy = 13.0 / 4 - 0.5, 9.5 / 4 - 0.5
+    fx, fy = (13.0 - 3.5) / 4, (9.5 - 3.5) / 4
     x0, y0, ax, ay = 2, 1, fx - 2, fy - 1
     want = (
         fmap[y0, x0] * (1 - ax) * (1 - ay)
@@ -128,6 +128,34 @@ def test_sample_image_matches_reference():
     np.testing.assert_allclose(got[3], fmap[4, 6], rtol=1e-6)  # border: clamped to the edge cell.
     np.testing.assert_array_equal(inside, [True, True, True, True, False])
     np.testing.assert_array_equal(got[4], 0.0)
+    with pytest.raises(ValueError, match="feature map"):
+        model.sample_image(jnp.asarray(fmap), jnp.asarray(uv), (20, 28), (2, 2, 2))
+
+
+@pytest.mark.parametrize("hw", [(16, 24), (13, 19)])
+def test_sampled_features_sit_where_the_convolutions_centre(hw):
+    """Conv3x3 layers whose kernels pass only their centre tap carry each window's centre
+    pixel through, so over an image holding each pixel's own (u, v) every feature cell holds
+    its centre: sampling the map anywhere between the cells must give back uv itself (even
+    and odd sizes: XLA pads a stride-2 layer (0, 1) or (1, 1))."""
+    h, w = hw
+    v, u = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+    x = jnp.asarray(np.stack([u, v], axis=-1), jnp.float32)
+    strides = (2, 2, 1)
+    centre = np.zeros((3, 3, 2, 2), np.float32)
+    centre[1, 1] = np.eye(2)
+    for s in strides:
+        layer = model.Conv3x3(2, s)
+        x = layer.apply({"params": {"kernel": centre, "bias": np.zeros(2, np.float32)}}, x)
+    (hc, oy, sy), (wc, ox, sx) = (model.feature_grid(n, strides) for n in hw)
+    assert x.shape == (hc, wc, 2)
+    rng = np.random.default_rng(0)
+    uv = np.stack(
+        [rng.uniform(ox, ox + sx * (wc - 1), 50), rng.uniform(oy, oy + sy * (hc - 1), 50)], -1
+    )
+    got, inside = model.sample_image(x, jnp.asarray(uv, jnp.float32), hw, strides)
+    assert bool(inside.all())
+    np.testing.assert_allclose(got, uv, atol=1e-4)
 
 
 @pytest.mark.parametrize("stride", [1, 2])
