@@ -30,7 +30,7 @@ import tempfile
 import cv2
 import numpy as np
 
-from freshnet_jax.geometry import box_truncation
+from freshnet_jax.geometry import box_truncation, rotation_from_axis
 from gsplat_jax.io import atomic
 
 LABEL_FIELDS = (
@@ -210,6 +210,17 @@ def _check_labels(labels: Labels, where: str) -> None:
         v = np.asarray(getattr(labels, k), np.float64)
         if n and not (np.all(np.isfinite(v)) and v.min() >= 0.0 and v.max() <= 1.0):
             raise ValueError(f"{where}: {k} must lie in [0, 1], got {v}")
+    # Each box takes the canonical roll about its axis (geometry.canonical_boxes): the network's
+    # boxes take it, and the augmentations rebuild it from the axis.
+    canonical = rotation_from_axis(np.asarray(labels.axis, np.float64).reshape(n, 3))
+    error = np.abs(np.asarray(labels.rotation, np.float64) - canonical).reshape(n, 9)
+    bad = np.flatnonzero(error.max(axis=1, initial=0.0) > 1e-5)
+    if len(bad):
+        raise ValueError(
+            f"{where}: labels {bad.tolist()} have a rotation that is not "
+            "geometry.rotation_from_axis(axis), the canonical roll of their axis (datasets "
+            "written before the canonical roll must be built again)"
+        )
 
 
 def _matrix(value, shape, where: str) -> np.ndarray:
@@ -464,6 +475,7 @@ class Dataset:
             raise ValueError(f"{path}: bad labels file ({type(e).__name__}: {e})") from e
         if np.isnan(labels.truncation).any():  # written before the field existed
             labels.truncation = truncation(labels, sample)
+        _check_labels(labels, str(path))
         self._occlusion[sample.id] = np.asarray(labels.occlusion)
         return filter_occlusion(labels, max_occlusion)
 

@@ -151,6 +151,11 @@ def test_writer_rejects_bad_samples(tmp_path):
         cut = make_labels([0.1, 0.2], truncation=[0.3, np.nan])
         with pytest.raises(ValueError, match="truncation must lie in"):
             w.add("y", "train", 1, "original", rgb, depth, K, pose, cut)
+        rolled = make_labels([0.1, 0.2])
+        rolled.rotation = rolled.rotation.copy()
+        rolled.rotation[1, :, 1:] *= -1  # the same axis, turned 180 degrees about it
+        with pytest.raises(ValueError, match=r"'y': labels \[1\] have a rotation that is not"):
+            w.add("y", "train", 1, "original", rgb, depth, K, pose, rolled)
         with pytest.raises(ValueError, match="cam_from_world"):
             w.add("y", "train", 1, "original", rgb, depth, K, pose[:3], Labels.empty())
         with pytest.raises(ValueError, match="'y' K: not a pinhole intrinsic matrix"):
@@ -257,6 +262,11 @@ def test_read_errors_name_the_file(ds_path):
 def test_lazy_read_errors_name_the_file(ds_path):
     ds = read_dataset(ds_path)
     a0 = ds.sample("a0")
+    rows = json.loads((ds_path / "labels/a0.json").read_text())
+    rows[2]["rotation"] = (np.asarray(rows[2]["rotation"]) * [1, -1, -1]).tolist()
+    (ds_path / "labels/a0.json").write_text(json.dumps(rows))  # a non-canonical roll
+    with pytest.raises(ValueError, match=f"{ds_path}/labels/a0.json: labels \\[2\\] have a rot"):
+        ds.labels(a0)
     (ds_path / "labels/a0.json").write_text('[{"fruit_id": 3}]')
     with pytest.raises(ValueError, match=f"{ds_path}/labels/a0.json: bad labels file"):
         ds.labels(a0)
