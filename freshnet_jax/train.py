@@ -136,7 +136,7 @@ def make_train_step(model, optimizer, schedule, loss_config, mesh: Mesh):
         def loss_of(params):
             outputs, new_rest = model.apply(
                 {"params": params, **rest}, batch, train=True, proposals=proposals,
-                rngs={"dropout": step_key}, mutable=list(rest),
+                mutable=list(rest),
             )  # fmt: skip
             loss, aux = losses.loss_fn(outputs, batch, limit, loss_config)
             return loss, (aux, new_rest)
@@ -264,7 +264,9 @@ def predict(
     (`make_forward`). -> [(Predictions, Labels)] per image, in the split's file order.
     """
     mesh = data_mesh()
-    key = json.dumps([config[k].to_dict() for k in ("data", "model", "post")] + [nms], default=str)
+    # make_forward reads data, model, post and the axis loss (the flip test's axis average).
+    parts = [config[k].to_dict() for k in ("data", "model", "post")]
+    key = json.dumps(parts + [config.loss.axis_loss, nms], default=str)
     if key not in _FORWARDS:  # one compilation for every model of a sweep
         _FORWARDS[key] = make_forward(FreshNet(config), config, nms)
     forward = _FORWARDS[key]
@@ -272,17 +274,20 @@ def predict(
     return predict_members(forward, stacked, config, dataset, split, mesh)[0]
 
 
-def constant_axis(dataset: Dataset, occlusion_limit: float) -> np.ndarray:
+def constant_axis(dataset: Dataset, occlusion_limit: float) -> np.ndarray | None:
     """[3] the mean label axis (camera frame, normalised) of the train split at a limit: the
-    constant-axis baseline of the angle errors."""
+    constant-axis baseline of the angle errors. None, with a warning, when there is none (no
+    train label at the limit, or their axes cancel out): the baseline is then NaN in the
+    metrics, and the run goes on."""
     axes = [dataset.labels(s, occlusion_limit).axis for s in dataset.split("train")]
     mean = np.concatenate(axes).reshape(-1, 3).sum(axis=0)
     norm = np.linalg.norm(mean)
     if norm < 1e-9:
-        raise ValueError(
-            f"{dataset.path}: no train labels at occlusion <= {occlusion_limit} (or their axes "
-            "cancel out); cannot form the constant-axis baseline"
-        )
+        logging.warning(
+            "%s: no train labels at occlusion <= %s (or their axes cancel out): no constant-axis "
+            "baseline (NaN in the metrics)", dataset.path, occlusion_limit
+        )  # fmt: skip
+        return None
     return mean / norm
 
 

@@ -1,7 +1,8 @@
 """FreshNet training state stacked over a leading model axis, its sweep members and optimiser.
 
 Several models (members) train in one vmapped step on the same batches: each member has its
-own training occlusion limit (label filter) and seed (initialisation and dropout), so every
+own training occlusion limit (label filter) and seed (initialisation and the refiner's
+proposal noise; the model has no dropout), so every
 leaf of the state has a leading axis M. Checkpoints use `gsplat_jax.train_state`'s orbax
 helpers (the typed PRNG keys are stored as raw key data).
 """
@@ -89,7 +90,7 @@ class TrainState:
     Attributes:
       variables: flax variables ({'params': ..., other collections}), leaves [M, ...].
       opt_state: optax state of variables['params'], leaves [M, ...].
-      key: [M] PRNG keys (dropout key of a step = fold_in(key, step)).
+      key: [M] PRNG keys (a step's key = fold_in(key, step): the refiner's proposal noise).
       step: [] int32, steps done (shared by all members).
       best_variables: the variables at each member's best validation score, leaves [M, ...].
       best_metric: [M] float32 best validation neutral F1 (-1 before the first evaluation).
@@ -115,14 +116,14 @@ def init_state(model, optimizer, members: list[dict], example_batch) -> TrainSta
     seeds = jnp.asarray([m["seed"] for m in members], jnp.uint32)
 
     def init_one(seed):
-        k_params, k_dropout, k_train = jax.random.split(jax.random.key(seed), 3)
+        # Three keys, the middle one unused (it fed a dropout stream the model never had), so
+        # that a seed keeps the keys it gave.
+        k_params, _, k_train = jax.random.split(jax.random.key(seed), 3)
         # The initialisers draw from an "rbg" key made from k_params' bits: XLA compiles one
         # RngBitGenerator per parameter much faster than threefry's loop (the smoke model's
         # init_state 24 -> 9 s on the 2-core CPU); training keeps the threefry keys.
         k_params = jax.random.wrap_key_data(jax.random.bits(k_params, (4,), jnp.uint32), impl="rbg")
-        variables = model.init(
-            {"params": k_params, "dropout": k_dropout}, example_batch, train=False
-        )
+        variables = model.init({"params": k_params}, example_batch, train=False)
         return variables, optimizer.init(variables["params"]), k_train
 
     # lax.map, not vmap: rbg's bits under vmap differ from one key's alone, and a member must

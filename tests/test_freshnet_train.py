@@ -184,6 +184,9 @@ def test_constant_axis_is_mean_train_axis(sphere_dataset):
     axes = np.concatenate([ds.labels(s, 0.5).axis for s in ds.split("train")])
     expected = axes.sum(0) / np.linalg.norm(axes.sum(0))
     np.testing.assert_allclose(train.constant_axis(ds, 0.5), expected, atol=1e-12)
+    # No label at a limit below every label's occlusion: no baseline, and no error either.
+    lowest = min(float(np.min(ds.labels(s, 1.0).occlusion, initial=1.0)) for s in ds.split("train"))
+    assert train.constant_axis(ds, lowest - 1e-3) is None
 
 
 def test_train_batches_resume_replays_the_order(sphere_dataset):
