@@ -265,8 +265,6 @@ def load_sample(dataset, sample, config) -> dict:
     rgb = dataset.image(sample)
     depth = dataset.depth(sample)
     K = np.asarray(sample.K, np.float64)
-    if rgb.shape[:2] != depth.shape:
-        raise ValueError(f"sample {sample.id}: image {rgb.shape[:2]} != depth {depth.shape}")
     xyz, colors, valid = backproject(depth, K, rgb, dc.min_depth_m, dc.max_depth_m)
     rng = np.random.default_rng(_sample_seed(str(sample.id), dc.seed))
     candidates = np.flatnonzero(valid)

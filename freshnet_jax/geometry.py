@@ -72,7 +72,8 @@ def rotation_from_axis(axis, xnp=np):
 
 def pitch_yaw_from_axis(axis, xnp=np):
     """axis: [..., 3] -> (pitch [...], yaw [...]) in radians, v = (cos p cos y, cos p sin y,
-    -sin p). Yaw is in (-pi, pi]; at the poles (|v_z| = 1) yaw is 0."""
+    -sin p). Yaw is arctan2's, in [-pi, pi] (-pi for a signed-zero -0.0 y); at the poles
+    (|v_z| = 1) yaw is 0."""
     a = _normalize(xnp.asarray(axis), xnp)
     pitch = xnp.arcsin(xnp.clip(-a[..., 2], -1.0, 1.0))
     horizontal = xnp.hypot(a[..., 0], a[..., 1]) > 1e-9

@@ -1,5 +1,6 @@
 """Tests of freshnet_jax.data: back-projection, sampling, neighbourhoods, augmentation, batching."""
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -367,3 +368,16 @@ def test_sample_cache_keeps_to_its_budget(tmp_path):
     data._CACHE.clear()
     list(data.batches(ds, "train", c, 0, augment=False, shuffle=False, drop_remainder=True))
     assert not data._CACHE
+
+
+def test_a_depth_image_of_another_size_is_named(tmp_path):
+    """The reader checks image and depth against samples.jsonl's size (so they agree)."""
+    write_tiny(tmp_path / "ds", [("s0", "train", 1, [0.1])])
+    ds = read_dataset(tmp_path / "ds")
+    sample = ds.sample("s0")
+    depth = cv2.imread(str(tmp_path / "ds" / sample.depth), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(tmp_path / "ds" / sample.depth), np.pad(depth, ((0, 1), (0, 0))))
+    with pytest.raises(
+        ValueError, match=r"ds/depth/s0.png: expected uint16 6x8, got uint16 \(7, 8\)"
+    ):
+        data.load_sample(ds, sample, small_config())
