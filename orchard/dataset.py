@@ -218,8 +218,9 @@ def _check_labels(labels: Labels, where: str) -> None:
     if len(bad):
         raise ValueError(
             f"{where}: labels {bad.tolist()} have a rotation that is not "
-            "geometry.rotation_from_axis(axis), the canonical roll of their axis (datasets "
-            "written before the canonical roll must be built again)"
+            "geometry.rotation_from_axis(axis), the canonical roll of their axis (make the "
+            "boxes with geometry.canonical_boxes; datasets written before it was the rule must "
+            "be built again)"
         )
 
 
