@@ -2,9 +2,9 @@
 
 Several models (members) train in one vmapped step on the same batches: each member has its
 own training occlusion limit (label filter) and seed (initialisation and the refiner's
-proposal noise; the model has no dropout), so every
-leaf of the state has a leading axis M. Checkpoints use `gsplat_jax.train_state`'s orbax
-helpers (the typed PRNG keys are stored as raw key data).
+proposal noise; the model has no dropout), so every leaf of the state has a leading axis M.
+Checkpoints use `gsplat_jax.train_state`'s orbax helpers (the typed PRNG keys are stored as
+raw key data).
 """
 
 from __future__ import annotations
